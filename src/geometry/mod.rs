@@ -12,7 +12,7 @@
 //!   `bearing_2^T E bearing_1 = 0`.
 //! - Camera frame: x right, y down, z forward. Rig frame = camera 0's frame.
 
-use nalgebra::{Rotation3, Vector3};
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 
 /// Relative rig motion `X_2 = rotation * X_1 + translation` (see module doc).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -39,13 +39,25 @@ impl RelPose {
 
     /// Rotation error in degrees against another pose.
     pub fn rotation_error_deg(&self, other: &RelPose) -> f64 {
-        self.rotation.angle_to(&other.rotation).to_degrees()
+        rotation_angle_between_deg(&self.rotation, &other.rotation)
     }
 
     /// Angle in degrees between the translation directions (sign-sensitive).
     /// Returns 180 when either translation is zero.
     pub fn translation_dir_error_deg(&self, other: &RelPose) -> f64 {
         angle_between_deg(&self.translation, &other.translation)
+    }
+}
+
+/// Angle of `a^T b` in degrees, accurate near 0 (nalgebra's `angle_to` uses an
+/// unclamped `acos` of the trace and returns NaN for nearly equal rotations).
+pub fn rotation_angle_between_deg(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
+    let q = UnitQuaternion::from_rotation_matrix(&(a.inverse() * b));
+    let angle = 2.0 * q.imag().norm().atan2(q.w.abs());
+    if angle.is_finite() {
+        angle.to_degrees()
+    } else {
+        180.0
     }
 }
 
@@ -80,3 +92,17 @@ pub fn bearing_is_valid(b: &Vector3<f64>) -> bool {
     let n2 = b.norm_squared();
     n2.is_finite() && n2 > 1e-24
 }
+
+pub mod calib_rotation;
+pub mod camera;
+pub mod epipolar_error;
+pub mod essential;
+pub mod gen_relpose_17pt;
+pub mod ransac;
+pub mod refine_central;
+pub mod refine_generalized;
+pub mod relpose_5pt;
+pub mod relpose_gyro;
+pub mod rig_motion;
+pub mod scale;
+pub mod triangulate;

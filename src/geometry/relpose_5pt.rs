@@ -1,0 +1,1736 @@
+//! Minimal relative pose of a central (spherical) camera from five bearing
+//! correspondences: Nister's five-point algorithm (Nister 2004, "An efficient
+//! solution to the five-point relative pose problem") with the degree-10
+//! polynomial solved by Sturm sequences, as in PoseLib.
+//!
+//! Hand-written because no maintained Rust crate provides a fast,
+//! allocation-free five-point solver that accepts bearings in any direction
+//! (the solver runs inside RANSAC, thousands of times per frame). Everything
+//! lives in fixed-size arrays on the stack.
+//!
+//! # Maths (conventions of the `geometry` module doc)
+//! `X_2 = R_2_1 X_1 + t_2_1`, `E = [t_2_1]_x R_2_1`, `b_2^T E b_1 = 0`.
+//! Bearings are unit vectors anywhere on the sphere; nothing divides by `z`.
+//!
+//! 1. **Null space.** With `E` stored row-major as `e` (`e[3i + j] = E_ij`),
+//!    each correspondence gives the linear equation `kron(b_2, b_1) . e = 0`
+//!    (coefficient of `E_ij` is `b_2[i] b_1[j]`). The 4-dimensional null space
+//!    of the 5x9 system is read from a Householder QR of its 9x5 transpose
+//!    `A^T = Q R`: the last four columns of `Q`, giving
+//!    `E = x X + y Y + z Z + W`. A (near) zero diagonal of `R` means
+//!    dependent correspondences (coincident points): no solution.
+//! 2. **Cubic constraints.** Every essential matrix satisfies `det(E) = 0`
+//!    and the nine trace constraints `2 E E^T E - trace(E E^T) E = 0`. With
+//!    the entries of `E` linear polynomials in `(x, y, z)`, these are ten
+//!    cubics over the 20 monomials of degree <= 3, expanded with small
+//!    coefficient-array products (linear: 4 coefficients `x, y, z, 1`;
+//!    quadratic: 10; cubic: 20). Each row is `sum_k quad_k * lin_k`; the
+//!    products are written out term by term, two rows at a time in
+//!    SIMD-friendly lanes, and checked against index tables built at compile
+//!    time from the monomial exponents.
+//! 3. **Elimination.** Columns ordered as
+//!    `x^3, y^3, x^2y, xy^2, x^2z, x^2, y^2z, y^2, xyz, xy |`
+//!    `xz^2, xz, x, yz^2, yz, y, z^3, z^2, z, 1`; Gauss-Jordan with partial
+//!    pivoting gives `[I | C]`, i.e. row `i` reads `m_i + sum_j C_ij n_j = 0`
+//!    (`n_j` the ten monomials right of the bar). The differences
+//!    `<k> = <4> - z <5>` (rows `x^2z`, `x^2`), `<l> = <6> - z <7>`
+//!    (`y^2z`, `y^2`) and `<m> = <8> - z <9>` (`xyz`, `xy`) cancel the leading
+//!    monomials and leave `x * (cubic in z) + y * (cubic in z) + (quartic in z)`:
+//!    for rows `(e, f)`,
+//!    `p_x(z) = -C_f0 z^3 + (C_e0 - C_f1) z^2 + (C_e1 - C_f2) z + C_e2`,
+//!    `p_y(z) = -C_f3 z^3 + (C_e3 - C_f4) z^2 + (C_e4 - C_f5) z + C_e5`,
+//!    `p_1(z) = -C_f6 z^4 + (C_e6 - C_f7) z^3 + (C_e7 - C_f8) z^2
+//!    + (C_e8 - C_f9) z + C_e9`.
+//! 4. **Univariate.** `B(z) [x y 1]^T = 0` with `B` the 3x3 matrix of these
+//!    polynomials, so `det B(z)` (degree 3 + 3 + 4 = 10) vanishes at every
+//!    solution. The rows of `B` are nearly dependent (coefficient norms ~1e3
+//!    whose independent parts are ~1e-1), and expanding the determinant
+//!    directly cancels away up to 1e-6 of the root accuracy; a Gram-Schmidt
+//!    pass over the rows (constant row operations: same determinant, same
+//!    null vectors) first removes that. The real roots of `det B` are isolated
+//!    by bisection on Sturm sequence sign counts (`p_0 = p`, `p_1 = p'`,
+//!    `p_{k+1} = -rem(p_{k-1}, p_k)`, from Fujiwara's root bound), then
+//!    polished by Newton's method safeguarded by the bracket. The code is
+//!    latency-bound here, so polynomials are evaluated as
+//!    `E(x^2) + x O(x^2)` (two short Horner chains in SIMD lanes) and all
+//!    brackets are polished in lockstep.
+//! 5. **Back-substitution.** For each root, `[x y 1] ~ v`, the largest cross
+//!    product of two rows of `B(z)`, and `E = v_0 X + v_1 Y + v_2 (z Z + W)`
+//!    (homogeneous, so no division by `v_2`). The rare roots whose `E` still
+//!    misses the cubic constraints by more than 1e-10 (near-double roots of
+//!    `det B`, whose solutions are nevertheless distinct in `(x, y, z)`) get
+//!    a few Gauss-Newton steps on those constraints. `E` is returned with
+//!    `||E||_F = sqrt(2)`.
+//! 6. **Pose.** [`relpose_5pt`] decomposes each `E` into its four motions
+//!    (`essential::motion_from_essential`) and keeps the one with positive
+//!    triangulated depths on all five correspondences.
+//!
+//! On noise-free random scenes (points all around the sphere) the best
+//! solution is exact to ~1e-12 degree in the median, and within 1e-6 degree
+//! in 99.98% of problems (see the tests).
+// Index arithmetic mirrors the equations; `!(a > b)` deliberately rejects NaN.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
+use nalgebra::{Matrix3, Matrix4x3, SMatrix, SVector, Vector3, Vector4};
+
+use crate::geometry::essential::motion_from_essential;
+use crate::geometry::triangulate::{cheirality_ok, triangulate_depths};
+use crate::geometry::{bearing_is_valid, RelPose};
+
+/// At most ten essential matrices satisfy five generic correspondences.
+pub const MAX_SOLUTIONS: usize = 10;
+
+/// Coefficients of `x, y, z, 1`.
+type Lin = [f64; 4];
+/// Coefficients of `x^2, y^2, z^2, xy, xz, yz, x, y, z, 1`.
+type Quad = [f64; 10];
+/// The ten cubic constraints: `m[constraint][c / 2][c % 2]` is the
+/// coefficient of cubic monomial `c` (elimination order, module doc step 3);
+/// columns are stored in pairs so that row operations vectorise.
+type Constraints = [[[f64; 2]; 10]; 10];
+
+#[cfg(test)]
+/// Exponents `(x, y, z)` of the linear monomials.
+const LIN_EXP: [[u8; 3]; 4] = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]];
+#[cfg(test)]
+/// Exponents of the quadratic monomials `x^2, y^2, z^2, xy, xz, yz, x, y, z, 1`.
+const QUAD_EXP: [[u8; 3]; 10] = [
+    [2, 0, 0],
+    [0, 2, 0],
+    [0, 0, 2],
+    [1, 1, 0],
+    [1, 0, 1],
+    [0, 1, 1],
+    [1, 0, 0],
+    [0, 1, 0],
+    [0, 0, 1],
+    [0, 0, 0],
+];
+#[cfg(test)]
+/// Exponents of the cubic monomials in elimination order (module doc, step 3).
+const CUBIC_EXP: [[u8; 3]; 20] = [
+    [3, 0, 0], // x^3
+    [0, 3, 0], // y^3
+    [2, 1, 0], // x^2 y
+    [1, 2, 0], // x y^2
+    [2, 0, 1], // x^2 z
+    [2, 0, 0], // x^2
+    [0, 2, 1], // y^2 z
+    [0, 2, 0], // y^2
+    [1, 1, 1], // x y z
+    [1, 1, 0], // x y
+    [1, 0, 2], // x z^2
+    [1, 0, 1], // x z
+    [1, 0, 0], // x
+    [0, 1, 2], // y z^2
+    [0, 1, 1], // y z
+    [0, 1, 0], // y
+    [0, 0, 3], // z^3
+    [0, 0, 2], // z^2
+    [0, 0, 1], // z
+    [0, 0, 0], // 1
+];
+
+#[cfg(test)]
+const fn index_of(table: &[[u8; 3]], e: [u8; 3]) -> usize {
+    let mut i = 0;
+    while i < table.len() {
+        if table[i][0] == e[0] && table[i][1] == e[1] && table[i][2] == e[2] {
+            return i;
+        }
+        i += 1;
+    }
+    panic!("monomial missing from table");
+}
+
+#[cfg(test)]
+const fn product_exp(a: [u8; 3], b: [u8; 3]) -> [u8; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+#[cfg(test)]
+/// `LIN_LIN[i][j]`: index in [`QUAD_EXP`] of `lin_i * lin_j`.
+const LIN_LIN: [[usize; 4]; 4] = {
+    let mut t = [[0; 4]; 4];
+    let mut i = 0;
+    while i < 4 {
+        let mut j = 0;
+        while j < 4 {
+            t[i][j] = index_of(&QUAD_EXP, product_exp(LIN_EXP[i], LIN_EXP[j]));
+            j += 1;
+        }
+        i += 1;
+    }
+    t
+};
+
+#[cfg(test)]
+/// `QUAD_LIN[i][j]`: index in [`CUBIC_EXP`] of `quad_i * lin_j`.
+const QUAD_LIN: [[usize; 4]; 10] = {
+    let mut t = [[0; 4]; 10];
+    let mut i = 0;
+    while i < 10 {
+        let mut j = 0;
+        while j < 4 {
+            t[i][j] = index_of(&CUBIC_EXP, product_exp(QUAD_EXP[i], LIN_EXP[j]));
+            j += 1;
+        }
+        i += 1;
+    }
+    t
+};
+
+/// A column of `A^T` whose component orthogonal to the previous ones is
+/// below this (relative to `|b_1| |b_2|`) makes the correspondences dependent.
+const RANK_TOL: f64 = 1e-10;
+/// Pivot threshold of the 10x10 elimination. Absolute: the null-space basis
+/// is orthonormal, so the constraint coefficients are O(1) (also rejects NaN).
+const PIVOT_TOL: f64 = 1e-13;
+/// Leading coefficients of the degree-10 polynomial below this (relative to
+/// the largest) are dropped. It must be tiny: a leading coefficient 1e-17
+/// times the constant one still puts roots at |z| ~ 50.
+const LEAD_TOL: f64 = 1e-50;
+/// Sturm sequence: a remainder below this (relative) is zero (common factor).
+const STURM_ZERO_TOL: f64 = 1e-14;
+/// Roots are searched in `|z| <= ROOT_LIMIT`.
+const ROOT_LIMIT: f64 = 1e25;
+/// Cap on Sturm evaluations while isolating roots (guarantees termination on
+/// numerically inconsistent sign counts).
+const MAX_STURM_EVALS: usize = 400;
+const MAX_NEWTON_ITERS: usize = 100;
+/// Roots whose essential matrix (unit norm) misses the cubic constraints by
+/// more than this are refined by Gauss-Newton (a few percent of them).
+const REFINE_TOL: f64 = 1e-10;
+const REFINE_ITERS: usize = 3;
+/// Newton stops after a relative step below this (the error after that
+/// step is about its square).
+const NEWTON_TOL: f64 = 1e-8;
+
+/// Every real essential matrix consistent with five correspondences (Frobenius norm sqrt(2)). Returns count.
+///
+/// `b_2[k]^T E b_1[k] = 0` for the returned `E` (see module doc). Invalid
+/// bearings (non-finite, zero) or dependent correspondences give 0.
+pub fn essential_5pt(
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+    out: &mut [Matrix3<f64>; MAX_SOLUTIONS],
+) -> usize {
+    if !b_1.iter().chain(b_2.iter()).all(bearing_is_valid) {
+        return 0;
+    }
+    let Some(basis) = null_space(b_1, b_2) else {
+        return 0;
+    };
+    let mut m = constraint_matrix(&basis);
+    let Some(c) = eliminate(&mut m) else {
+        return 0;
+    };
+    let mut rows = [
+        b_row(&c[0], &c[1]),
+        b_row(&c[2], &c[3]),
+        b_row(&c[4], &c[5]),
+    ];
+    orthogonalize_rows(&mut rows);
+    let poly = det_b(&rows);
+    let mut roots = [0.0; 10];
+    let n_roots = real_roots(&poly, &mut roots);
+
+    let mut n = 0;
+    for &z in &roots[..n_roots] {
+        if let Some(e) = essential_from_root(&basis, &rows, z) {
+            out[n] = e;
+            n += 1;
+        }
+    }
+    n
+}
+
+/// The essential matrix (`||E||_F = sqrt(2)`) of a root `z` of `det B`
+/// (module doc, step 5).
+fn essential_from_root(basis: &[[f64; 9]; 4], rows: &[BRow; 3], z: f64) -> Option<Matrix3<f64>> {
+    let eval =
+        |(p_x, p_y, p_1): &BRow| Vector3::new(horner(p_x, z), horner(p_y, z), horner(p_1, z));
+    let b = [eval(&rows[0]), eval(&rows[1]), eval(&rows[2])];
+    let cands = [b[0].cross(&b[1]), b[0].cross(&b[2]), b[1].cross(&b[2])];
+    let mut v = cands[0];
+    for c in &cands[1..] {
+        if c.norm_squared() > v.norm_squared() {
+            v = *c;
+        }
+    }
+    // Null-space coefficients (x, y, z, 1) ~ (v_0, v_1, v_2 z, v_2); unit,
+    // so that ||E||_F = 1 (orthonormal basis).
+    let a = Vector4::new(v[0], v[1], v[2] * z, v[2]);
+    let norm = a.norm();
+    if !(norm.is_finite() && norm > f64::MIN_POSITIVE) {
+        return None;
+    }
+    let mut a = a / norm;
+    let mut e = combine(basis, &a);
+    if essential_residual(&e).norm_squared() > REFINE_TOL * REFINE_TOL {
+        a = refine_coefficients(basis, &a);
+        e = combine(basis, &a);
+    }
+    Some(e * std::f64::consts::SQRT_2)
+}
+
+/// `E = sum_n a_n B_n` for the null-space basis `B_n` (row-major).
+fn combine(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| {
+        let k = 3 * i + j;
+        a[0] * basis[0][k] + a[1] * basis[1][k] + a[2] * basis[2][k] + a[3] * basis[3][k]
+    })
+}
+
+/// `[det E, vec(2 E E^T E - trace(E E^T) E)]`: zero for an essential matrix.
+fn essential_residual(e: &Matrix3<f64>) -> SVector<f64, 10> {
+    let eet = e * e.transpose();
+    let t = 2.0 * eet * e - eet.trace() * e;
+    let mut r = SVector::<f64, 10>::zeros();
+    r[0] = e.determinant();
+    for (k, v) in t.iter().enumerate() {
+        r[k + 1] = *v;
+    }
+    r
+}
+
+/// Gauss-Newton on the essential constraints over the unit null-space
+/// coefficients `a` (steps tangent to the unit sphere: the constraints are
+/// homogeneous). Used for the rare roots that the univariate elimination
+/// leaves inaccurate (near-double roots of the degree-10 polynomial, whose
+/// solutions are still well separated in `(x, y, z)`). Returns `a` unchanged
+/// unless the residual decreases.
+fn refine_coefficients(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Vector4<f64> {
+    let b: [Matrix3<f64>; 4] = basis.map(|m| Matrix3::from_row_slice(&m));
+    // Orthonormal basis of the tangent space: columns m' != m of the
+    // Householder reflection sending a to -+e_m.
+    let tangent = |a: &Vector4<f64>| {
+        let m = a.iamax();
+        let mut w = *a;
+        w[m] += a[m].signum();
+        let scale = 2.0 / w.norm_squared();
+        let mut u = Matrix4x3::zeros();
+        for (col, i) in (0..4).filter(|&i| i != m).enumerate() {
+            for r in 0..4 {
+                let delta = if r == i { 1.0 } else { 0.0 };
+                u[(r, col)] = delta - scale * w[r] * w[i];
+            }
+        }
+        u
+    };
+    let mut best = *a;
+    let mut best_res = essential_residual(&combine(basis, a)).norm();
+    let mut cur = *a;
+    for _ in 0..REFINE_ITERS {
+        let e = combine(basis, &cur);
+        let r = essential_residual(&e);
+        let eet = e * e.transpose();
+        let ete = e.transpose() * e;
+        let tr = eet.trace();
+        // d det(E)[D] = sum_ij cof(E)_ij D_ij; cof(E) has rows r_1 x r_2, ...
+        let (r0, r1, r2) = (e.row(0), e.row(1), e.row(2));
+        let cof = Matrix3::from_rows(&[r1.cross(&r2), r2.cross(&r0), r0.cross(&r1)]);
+        let mut jac = SMatrix::<f64, 10, 4>::zeros();
+        for (n, d) in b.iter().enumerate() {
+            jac[(0, n)] = cof.dot(d);
+            let dt =
+                2.0 * (d * ete + e * d.transpose() * e + eet * d) - (2.0 * e.dot(d)) * e - tr * d;
+            for (k, v) in dt.iter().enumerate() {
+                jac[(k + 1, n)] = *v;
+            }
+        }
+        let u = tangent(&cur);
+        let j_t = jac * u;
+        let Some(chol) = (j_t.transpose() * j_t).cholesky() else {
+            break;
+        };
+        let step = chol.solve(&(-(j_t.transpose() * r)));
+        let next = (cur + u * step).normalize();
+        let res = essential_residual(&combine(basis, &next)).norm();
+        if !(res < best_res) {
+            break;
+        }
+        best = next;
+        best_res = res;
+        cur = next;
+    }
+    best
+}
+
+/// Relative poses: each real E decomposed, keeping the candidate whose triangulated depths are positive on
+/// all five points (unit translation). Returns count.
+pub fn relpose_5pt(
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+    out: &mut [RelPose; MAX_SOLUTIONS],
+) -> usize {
+    let mut essentials = [Matrix3::zeros(); MAX_SOLUTIONS];
+    let n_e = essential_5pt(b_1, b_2, &mut essentials);
+    let mut cands = [RelPose::identity(); 4];
+    let mut n = 0;
+    for e in &essentials[..n_e] {
+        if motion_from_essential(e, &mut cands) != 4 {
+            continue;
+        }
+        if let Some(c) = select_in_front(&cands, b_1, b_2) {
+            out[n] = c;
+            n += 1;
+        }
+    }
+    n
+}
+
+/// The candidate of `motion_from_essential` with all five points in front
+/// of both cameras. The depths of point 0 under `(R_a, t)` pick it: negating
+/// `t` negates both depths, so `(+, +)` means `(R_a, t)`, `(-, -)` means
+/// `(R_a, -t)`, and mixed signs mean the twisted pair `R_b` (same rule). The
+/// other points only confirm. All candidates are tried when point 0 has no
+/// depth (parallel rays).
+fn select_in_front(
+    cands: &[RelPose; 4],
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+) -> Option<RelPose> {
+    let sign_pattern = |c: &RelPose| {
+        triangulate_depths(c, &b_1[0], &b_2[0]).map(|(l_1, l_2)| {
+            if l_1 > 0.0 && l_2 > 0.0 {
+                Some(0)
+            } else if l_1 < 0.0 && l_2 < 0.0 {
+                Some(1)
+            } else {
+                None
+            }
+        })
+    };
+    let all_in_front = |c: &RelPose| b_1.iter().zip(b_2).all(|(p, q)| cheirality_ok(c, p, q));
+    let chosen = match sign_pattern(&cands[0]) {
+        Some(Some(i)) => i,
+        Some(None) => match sign_pattern(&cands[2]) {
+            Some(Some(i)) => 2 + i,
+            Some(None) => return None,
+            None => return cands.iter().copied().find(all_in_front),
+        },
+        None => return cands.iter().copied().find(all_in_front),
+    };
+    let c = &cands[chosen];
+    b_1[1..]
+        .iter()
+        .zip(&b_2[1..])
+        .all(|(p, q)| cheirality_ok(c, p, q))
+        .then_some(*c)
+}
+
+/// Orthonormal basis `X, Y, Z, W` (row-major 3x3 each) of the null space of
+/// the 5x9 epipolar system, by Householder QR of its transpose.
+fn null_space(b_1: &[Vector3<f64>; 5], b_2: &[Vector3<f64>; 5]) -> Option<[[f64; 9]; 4]> {
+    // Columns of A^T, each scaled to unit norm.
+    let mut a = [[0.0; 9]; 5];
+    for k in 0..5 {
+        let s = 1.0 / (b_1[k].norm() * b_2[k].norm());
+        for i in 0..3 {
+            for j in 0..3 {
+                a[k][3 * i + j] = b_2[k][i] * b_1[k][j] * s;
+            }
+        }
+    }
+    // Householder vectors v_k (zero above k) with H_k = I - beta_k v_k v_k^T.
+    // All loops run over the full length 9 (the zeros make that exact), so
+    // they unroll and vectorise.
+    let mut v = [[0.0; 9]; 5];
+    let mut beta = [0.0; 5];
+    for k in 0..5 {
+        let mut w = a[k];
+        for x in w[..k].iter_mut() {
+            *x = 0.0;
+        }
+        let norm = dot9(&w, &w).sqrt();
+        if !(norm > RANK_TOL) {
+            return None;
+        }
+        let alpha = if w[k] > 0.0 { -norm } else { norm };
+        // v^T v = 2 norm (norm + |a_kk|).
+        beta[k] = 1.0 / (norm * (norm + w[k].abs()));
+        w[k] -= alpha;
+        for j in k + 1..5 {
+            let d = beta[k] * dot9(&w, &a[j]);
+            for i in 0..9 {
+                a[j][i] -= d * w[i];
+            }
+        }
+        v[k] = w;
+    }
+    // Q e_j = H_0 H_1 ... H_4 e_j for j = 5..8.
+    let mut basis = [[0.0; 9]; 4];
+    for (q, col) in basis.iter_mut().zip(5..9) {
+        q[col] = 1.0;
+        for k in (0..5).rev() {
+            let d = beta[k] * dot9(&v[k], q);
+            for i in 0..9 {
+                q[i] -= d * v[k][i];
+            }
+        }
+    }
+    Some(basis)
+}
+
+/// Dot product of 9-vectors, summed as a tree (short dependency chain).
+#[inline(always)]
+fn dot9(a: &[f64; 9], b: &[f64; 9]) -> f64 {
+    let p: [f64; 9] = std::array::from_fn(|i| a[i] * b[i]);
+    ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7])) + p[8]
+}
+
+/// Product of linear polynomials (terms from `LIN_LIN`, written out so the
+/// compiler keeps everything in registers; checked against the table in the
+/// tests).
+#[inline(always)]
+fn mul_lin_lin(a: &Lin, b: &Lin) -> Quad {
+    [
+        a[0] * b[0],
+        a[1] * b[1],
+        a[2] * b[2],
+        a[0] * b[1] + a[1] * b[0],
+        a[0] * b[2] + a[2] * b[0],
+        a[1] * b[2] + a[2] * b[1],
+        a[0] * b[3] + a[3] * b[0],
+        a[1] * b[3] + a[3] * b[1],
+        a[2] * b[3] + a[3] * b[2],
+        a[3] * b[3],
+    ]
+}
+
+/// Two polynomials side by side: `[coefficient][lane]`.
+type Pair<const N: usize> = [[f64; 2]; N];
+
+#[inline(always)]
+fn mul2(a: &[f64; 2], b: &[f64; 2]) -> [f64; 2] {
+    [a[0] * b[0], a[1] * b[1]]
+}
+
+#[inline(always)]
+fn fma2(acc: [f64; 2], a: &[f64; 2], b: &[f64; 2]) -> [f64; 2] {
+    [acc[0] + a[0] * b[0], acc[1] + a[1] * b[1]]
+}
+
+/// Two quadratic-times-linear products at once (lanes; the compiler
+/// vectorises them). Terms from `QUAD_LIN`, written out; checked against
+/// the table in the tests. Result `[cubic monomial][lane]`.
+#[inline(always)]
+fn mul_quad_lin2(a: &Pair<10>, b: &Pair<4>) -> Pair<20> {
+    [
+        mul2(&a[0], &b[0]),
+        mul2(&a[1], &b[1]),
+        fma2(mul2(&a[0], &b[1]), &a[3], &b[0]),
+        fma2(mul2(&a[1], &b[0]), &a[3], &b[1]),
+        fma2(mul2(&a[0], &b[2]), &a[4], &b[0]),
+        fma2(mul2(&a[0], &b[3]), &a[6], &b[0]),
+        fma2(mul2(&a[1], &b[2]), &a[5], &b[1]),
+        fma2(mul2(&a[1], &b[3]), &a[7], &b[1]),
+        fma2(fma2(mul2(&a[3], &b[2]), &a[4], &b[1]), &a[5], &b[0]),
+        fma2(fma2(mul2(&a[3], &b[3]), &a[6], &b[1]), &a[7], &b[0]),
+        fma2(mul2(&a[2], &b[0]), &a[4], &b[2]),
+        fma2(fma2(mul2(&a[4], &b[3]), &a[6], &b[2]), &a[8], &b[0]),
+        fma2(mul2(&a[6], &b[3]), &a[9], &b[0]),
+        fma2(mul2(&a[2], &b[1]), &a[5], &b[2]),
+        fma2(fma2(mul2(&a[5], &b[3]), &a[7], &b[2]), &a[8], &b[1]),
+        fma2(mul2(&a[7], &b[3]), &a[9], &b[1]),
+        mul2(&a[2], &b[2]),
+        fma2(mul2(&a[2], &b[3]), &a[8], &b[2]),
+        fma2(mul2(&a[8], &b[3]), &a[9], &b[2]),
+        mul2(&a[9], &b[3]),
+    ]
+}
+
+/// The ten cubic constraints (rows: the nine entries of
+/// `2 E E^T E - trace(E E^T) E`, then `det E`) over `CUBIC_EXP`.
+fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
+    let mut e = [[[0.0; 4]; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            for n in 0..4 {
+                e[i][j][n] = basis[n][3 * i + j];
+            }
+        }
+    }
+    // S = E E^T (symmetric).
+    let mut s = [[[0.0; 10]; 3]; 3];
+    for i in 0..3 {
+        for j in i..3 {
+            let mut acc = [0.0; 10];
+            for k in 0..3 {
+                let p = mul_lin_lin(&e[i][k], &e[j][k]);
+                for (a, b) in acc.iter_mut().zip(&p) {
+                    *a += b;
+                }
+            }
+            s[i][j] = acc;
+            s[j][i] = acc;
+        }
+    }
+    // Q = 2 S - trace(S) I.
+    let mut q = s;
+    for i in 0..3 {
+        for j in 0..3 {
+            for c in 0..10 {
+                q[i][j][c] *= 2.0;
+            }
+        }
+    }
+    for c in 0..10 {
+        let trace = s[0][0][c] + s[1][1][c] + s[2][2][c];
+        for i in 0..3 {
+            q[i][i][c] -= trace;
+        }
+    }
+    // det E = sum_k E_0k cof_0k.
+    let mut minors = [[0.0; 10]; 3];
+    for k in 0..3 {
+        let (k1, k2) = ((k + 1) % 3, (k + 2) % 3);
+        let p = mul_lin_lin(&e[1][k1], &e[2][k2]);
+        let n = mul_lin_lin(&e[1][k2], &e[2][k1]);
+        for c in 0..10 {
+            minors[k][c] = p[c] - n[c];
+        }
+    }
+    // Every row is sum_k quad_k * lin_k: row 3i + j of Q E has Q_ik and
+    // E_kj, row 9 (det) has cof_0k and E_0k. Rows are computed in pairs.
+    let quad = |r: usize, k: usize| if r < 9 { &q[r / 3][k] } else { &minors[k] };
+    let lin = |r: usize, k: usize| if r < 9 { &e[k][r % 3] } else { &e[0][k] };
+    let mut m = [[[0.0; 2]; 10]; 10];
+    for p in 0..5 {
+        let (r0, r1) = (2 * p, 2 * p + 1);
+        let mut acc = [[0.0; 2]; 20];
+        for k in 0..3 {
+            let (qa, qb) = (quad(r0, k), quad(r1, k));
+            let (la, lb) = (lin(r0, k), lin(r1, k));
+            let a: Pair<10> = std::array::from_fn(|n| [qa[n], qb[n]]);
+            let b: Pair<4> = std::array::from_fn(|n| [la[n], lb[n]]);
+            let prod = mul_quad_lin2(&a, &b);
+            for c in 0..20 {
+                acc[c] = [acc[c][0] + prod[c][0], acc[c][1] + prod[c][1]];
+            }
+        }
+        for c in 0..20 {
+            m[r0][c / 2][c % 2] = acc[c][0];
+            m[r1][c / 2][c % 2] = acc[c][1];
+        }
+    }
+    m
+}
+
+/// Gauss-Jordan with partial pivoting of the left 10x10 block to the
+/// identity; returns rows 4..9 of `C` in `[I | C]` (`c[r - 4][j]`).
+///
+/// Rows are never swapped: the pivot of step `k` is the largest entry of
+/// column `k` among the rows not yet used as pivots, and row `order[k]`
+/// plays the role of row `k` of `[I | C]`. Only the rows that end up as rows
+/// 4..9 of `C` are fully reduced; the pivots of steps 0..3 are reduced
+/// forward only (they are needed just as pivots). Row operations run over
+/// the full width (fixed length, vectorised): entries left of column `k`
+/// are never read again. `None` when the block is (numerically) singular.
+fn eliminate(m: &mut Constraints) -> Option<[[f64; 10]; 6]> {
+    let mut order = [0; 10];
+    let mut used = [false; 10];
+    let mut frozen = [false; 10];
+    for k in 0..10 {
+        let (kp, kl) = (k / 2, k % 2);
+        let mut p = 10;
+        let mut best = PIVOT_TOL;
+        for r in 0..10 {
+            let v = m[r][kp][kl].abs();
+            if !used[r] && v > best {
+                best = v;
+                p = r;
+            }
+        }
+        if p == 10 {
+            return None; // singular (or NaN)
+        }
+        used[p] = true;
+        frozen[p] = k < 4;
+        order[k] = p;
+        let inv = 1.0 / m[p][kp][kl];
+        let mut pivot = m[p];
+        for pair in pivot.iter_mut() {
+            *pair = [pair[0] * inv, pair[1] * inv];
+        }
+        m[p] = pivot;
+        for (r, row) in m.iter_mut().enumerate() {
+            if r == p || frozen[r] {
+                continue;
+            }
+            let f = row[kp][kl];
+            for i in 0..10 {
+                row[i] = [row[i][0] - f * pivot[i][0], row[i][1] - f * pivot[i][1]];
+            }
+        }
+    }
+    let mut c = [[0.0; 10]; 6];
+    for (r, out) in c.iter_mut().enumerate() {
+        let row = &m[order[r + 4]];
+        for j in 0..10 {
+            out[j] = row[5 + j / 2][j % 2];
+        }
+    }
+    Some(c)
+}
+
+/// A row `(p_x, p_y, p_1)` of `B(z)`, coefficients ascending in `z`.
+type BRow = ([f64; 4], [f64; 4], [f64; 5]);
+
+fn row_dot(a: &BRow, b: &BRow) -> f64 {
+    let mut d = 0.0;
+    for i in 0..4 {
+        d += a.0[i] * b.0[i] + a.1[i] * b.1[i];
+    }
+    for i in 0..5 {
+        d += a.2[i] * b.2[i];
+    }
+    d
+}
+
+/// `a -= s b`.
+fn row_sub_scaled(a: &mut BRow, s: f64, b: &BRow) {
+    for i in 0..4 {
+        a.0[i] -= s * b.0[i];
+        a.1[i] -= s * b.1[i];
+    }
+    for i in 0..5 {
+        a.2[i] -= s * b.2[i];
+    }
+}
+
+/// Gram-Schmidt of the rows of `B` as coefficient vectors (constant row
+/// operations, so `det B(z)` and the null vectors are unchanged). The rows
+/// are typically nearly dependent (norms ~1e3 shrinking to ~1e-1), and the
+/// determinant expansion of the orthogonalised rows avoids the cancellation
+/// that otherwise costs up to 1e-6 in the roots.
+fn orthogonalize_rows(rows: &mut [BRow; 3]) {
+    let mut n2 = [
+        row_dot(&rows[0], &rows[0]),
+        row_dot(&rows[1], &rows[1]),
+        row_dot(&rows[2], &rows[2]),
+    ];
+    // Largest row first.
+    let first = if n2[0] >= n2[1] && n2[0] >= n2[2] {
+        0
+    } else if n2[1] >= n2[2] {
+        1
+    } else {
+        2
+    };
+    rows.swap(0, first);
+    n2.swap(0, first);
+    if !(n2[0] > 0.0) {
+        return;
+    }
+    for pass in 0..GS_PASSES {
+        let _ = pass;
+        for i in 1..3 {
+            for j in 0..i {
+                let nj = row_dot(&rows[j], &rows[j]);
+                if nj > 0.0 {
+                    let (head, tail) = rows.split_at_mut(i);
+                    let s = row_dot(&tail[0], &head[j]) / nj;
+                    row_sub_scaled(&mut tail[0], s, &head[j]);
+                }
+            }
+        }
+    }
+}
+const GS_PASSES: usize = 1;
+
+/// Row of `B(z)` from the rows `e` and `f = e + 1` of `C` (module doc,
+/// step 3): `(p_x, p_y, p_1)`, coefficients ascending in `z`.
+fn b_row(e: &[f64; 10], f: &[f64; 10]) -> BRow {
+    let ce = |j: usize| e[j];
+    let cf = |j: usize| f[j];
+    (
+        [ce(2), ce(1) - cf(2), ce(0) - cf(1), -cf(0)],
+        [ce(5), ce(4) - cf(5), ce(3) - cf(4), -cf(3)],
+        [ce(9), ce(8) - cf(9), ce(7) - cf(8), ce(6) - cf(7), -cf(6)],
+    )
+}
+
+/// Product of polynomials (ascending coefficients); `C = A + B - 1`.
+#[inline(always)]
+fn poly_mul<const A: usize, const B: usize, const C: usize>(
+    a: &[f64; A],
+    b: &[f64; B],
+) -> [f64; C] {
+    debug_assert_eq!(A + B - 1, C);
+    let mut out = [0.0; C];
+    for i in 0..A {
+        for j in 0..B {
+            out[i + j] += a[i] * b[j];
+        }
+    }
+    out
+}
+
+fn poly_sub<const N: usize>(a: &[f64; N], b: &[f64; N]) -> [f64; N] {
+    let mut out = *a;
+    for i in 0..N {
+        out[i] -= b[i];
+    }
+    out
+}
+
+/// `det B(z)` by cofactor expansion along the first row; degree 10.
+fn det_b(rows: &[BRow; 3]) -> [f64; 11] {
+    let (k_x, k_y, k_1) = &rows[0];
+    let (l_x, l_y, l_1) = &rows[1];
+    let (m_x, m_y, m_1) = &rows[2];
+    let c_x: [f64; 8] = poly_sub(&poly_mul(l_y, m_1), &poly_mul(l_1, m_y));
+    let c_y: [f64; 8] = poly_sub(&poly_mul(l_1, m_x), &poly_mul(l_x, m_1));
+    let c_1: [f64; 7] = poly_sub(&poly_mul(l_x, m_y), &poly_mul(l_y, m_x));
+    let a: [f64; 11] = poly_mul(k_x, &c_x);
+    let b: [f64; 11] = poly_mul(k_y, &c_y);
+    let c: [f64; 11] = poly_mul(k_1, &c_1);
+    let mut out = [0.0; 11];
+    for i in 0..11 {
+        out[i] = a[i] + b[i] + c[i];
+    }
+    out
+}
+
+/// Polynomial value, coefficients ascending.
+#[inline(always)]
+fn horner(c: &[f64], x: f64) -> f64 {
+    c.iter().rev().fold(0.0, |acc, &a| acc * x + a)
+}
+
+/// Number of sign changes in a sequence of (at most 32) values, zeros
+/// skipped.
+#[inline(always)]
+fn count_sign_changes(values: &[f64]) -> i32 {
+    let mut neg = 0_u32;
+    let mut any_zero = false;
+    for (k, &v) in values.iter().enumerate() {
+        neg |= ((v < 0.0) as u32) << k;
+        any_zero |= v == 0.0;
+    }
+    if !any_zero {
+        // Adjacent sign bits that differ.
+        let mask = (1_u32 << (values.len() - 1)) - 1;
+        return ((neg ^ (neg >> 1)) & mask).count_ones() as i32;
+    }
+    let mut count = 0;
+    let mut prev = 0.0_f64;
+    for &v in values {
+        if v != 0.0 {
+            if prev != 0.0 && (v < 0.0) != (prev < 0.0) {
+                count += 1;
+            }
+            prev = v;
+        }
+    }
+    count
+}
+
+/// A Sturm sequence `p_0 = p, p_1 = p', p_{k+1} = -rem(p_{k-1}, p_k)`, each
+/// member scaled to a leading coefficient of +-1 (positive scaling keeps the
+/// sign counts).
+trait SturmSequence {
+    /// `p_0` (zero-padded, `|leading coefficient| = 1`).
+    fn p0(&self) -> &[f64; 11];
+    fn degree(&self) -> usize;
+    /// Number of sign changes of the sequence at `x`; the number of distinct
+    /// real roots in `(a, b]` is `sign_changes(a) - sign_changes(b)`.
+    fn sign_changes(&self, x: f64) -> i32;
+}
+
+/// The generic case: `p` of degree 10 and every remainder of degree exactly
+/// one less, so that `p_k` has degree `10 - k` and each division has a
+/// linear quotient `q_1 z + q_0`.
+struct Sturm10 {
+    /// `p_0`, zero-padded.
+    p0: [f64; 11],
+    /// `split[k][j] = [p_k[2j], p_k[2j + 1]]`: `p_k(x) = E_k(x^2) + x O_k(x^2)`
+    /// with both halves evaluated together (two SIMD lanes, chains of at most
+    /// six steps instead of eleven).
+    split: [[[f64; 2]; 6]; 11],
+}
+
+impl Sturm10 {
+    /// `None` when a remainder loses more than one degree (then use
+    /// [`SturmGeneric`]).
+    fn new(p: &[f64; 11]) -> Option<Self> {
+        let mut s = [[0.0; 11]; 12];
+        let inv = 1.0 / p[10].abs();
+        for i in 0..11 {
+            s[0][i] = p[i] * inv;
+        }
+        for i in 1..11 {
+            s[1][i - 1] = s[0][i] * (i as f64 / 10.0);
+        }
+        for k in 1..10 {
+            let d = 10 - k; // degree of s[k]
+            let (a, b) = (&s[k - 1], &s[k]);
+            // Leading coefficients are +-1, so dividing by b[d] is
+            // multiplying by it.
+            let lb = b[d];
+            let q1 = a[d + 1] * lb;
+            let q0 = (a[d] - q1 * b[d - 1]) * lb;
+            let mut r = [0.0; 11];
+            r[0] = a[0] - q0 * b[0];
+            for i in 1..11 {
+                r[i] = a[i] - q1 * b[i - 1] - q0 * b[i];
+            }
+            for v in r[d..].iter_mut() {
+                *v = 0.0; // cancelled exactly by construction
+            }
+            let lead = r[d - 1].abs();
+            if !(lead > STURM_ZERO_TOL * r_max(&r) && lead.is_finite()) {
+                return None;
+            }
+            let inv = -1.0 / lead;
+            for i in 0..11 {
+                s[k + 1][i] = r[i] * inv;
+            }
+        }
+        // Even/odd coefficient pairs of every member.
+        let split = std::array::from_fn(|k| {
+            std::array::from_fn(|j| [s[k][2 * j], if j < 5 { s[k][2 * j + 1] } else { 0.0 }])
+        });
+        Some(Self { p0: s[0], split })
+    }
+}
+
+/// `E(y) + x O(y)` from the first `N` even/odd coefficient pairs.
+#[inline(always)]
+fn split_eval<const N: usize>(c: &[[f64; 2]; 6], x: f64, y: f64) -> f64 {
+    let mut v = [0.0; 2];
+    for i in (0..N).rev() {
+        v = [v[0] * y + c[i][0], v[1] * y + c[i][1]];
+    }
+    v[0] + x * v[1]
+}
+
+impl SturmSequence for Sturm10 {
+    fn p0(&self) -> &[f64; 11] {
+        &self.p0
+    }
+
+    fn degree(&self) -> usize {
+        10
+    }
+
+    fn sign_changes(&self, x: f64) -> i32 {
+        let (p, y) = (&self.split, x * x);
+        // p_k has degree 10 - k: (12 - k) / 2 coefficient pairs.
+        count_sign_changes(&[
+            split_eval::<6>(&p[0], x, y),
+            split_eval::<5>(&p[1], x, y),
+            split_eval::<5>(&p[2], x, y),
+            split_eval::<4>(&p[3], x, y),
+            split_eval::<4>(&p[4], x, y),
+            split_eval::<3>(&p[5], x, y),
+            split_eval::<3>(&p[6], x, y),
+            split_eval::<2>(&p[7], x, y),
+            split_eval::<2>(&p[8], x, y),
+            split_eval::<1>(&p[9], x, y),
+            split_eval::<1>(&p[10], x, y),
+        ])
+    }
+}
+
+/// Any degree <= 10, with degree drops and early termination (common
+/// factors) handled; used when [`Sturm10`] does not apply.
+struct SturmGeneric {
+    poly: [[f64; 11]; 11],
+    deg: [usize; 11],
+    len: usize,
+}
+
+impl SturmGeneric {
+    /// `p` ascending with `p[n] != 0`, `1 <= n <= 10`.
+    fn new(p: &[f64; 11], n: usize) -> Self {
+        let mut s = SturmGeneric {
+            poly: [[0.0; 11]; 11],
+            deg: [0; 11],
+            len: 2,
+        };
+        let inv = 1.0 / p[n].abs();
+        for i in 0..=n {
+            s.poly[0][i] = p[i] * inv;
+        }
+        s.deg[0] = n;
+        let inv_d = 1.0 / (n as f64);
+        for i in 1..=n {
+            s.poly[1][i - 1] = s.poly[0][i] * (i as f64) * inv_d;
+        }
+        s.deg[1] = n - 1;
+        while s.len < 11 && s.deg[s.len - 1] > 0 {
+            let k = s.len - 1;
+            let (da, db) = (s.deg[k - 1], s.deg[k]);
+            let b = s.poly[k];
+            let mut r = s.poly[k - 1];
+            for i in (db..=da).rev() {
+                let q = r[i] / b[db];
+                for j in 0..=db {
+                    r[i - db + j] -= q * b[j];
+                }
+            }
+            let scale_a = r_max(&s.poly[k - 1][..=da]);
+            let scale_r = r_max(&r[..db]);
+            if !(scale_r > STURM_ZERO_TOL * scale_a) {
+                break; // p_{k-1} and p_k share a factor: the sequence ends.
+            }
+            let mut dr = db - 1;
+            while dr > 0 && r[dr].abs() <= STURM_ZERO_TOL * scale_r {
+                dr -= 1;
+            }
+            let inv = -1.0 / r[dr].abs();
+            let next = &mut s.poly[k + 1];
+            for i in 0..=dr {
+                next[i] = r[i] * inv;
+            }
+            s.deg[k + 1] = dr;
+            s.len += 1;
+        }
+        s
+    }
+}
+
+impl SturmSequence for SturmGeneric {
+    fn p0(&self) -> &[f64; 11] {
+        &self.poly[0]
+    }
+
+    fn degree(&self) -> usize {
+        self.deg[0]
+    }
+
+    fn sign_changes(&self, x: f64) -> i32 {
+        let mut values = [0.0; 11];
+        for k in 0..self.len {
+            values[k] = horner(&self.poly[k][..=self.deg[k]], x);
+        }
+        count_sign_changes(&values[..self.len])
+    }
+}
+
+/// `floor(log2(x))` for finite `x > 0` (normal numbers; subnormals give
+/// -1023, an under-estimate that only loosens the bound).
+fn binary_exponent(x: f64) -> i32 {
+    ((x.to_bits() >> 52) & 0x7ff) as i32 - 1023
+}
+
+fn r_max(c: &[f64]) -> f64 {
+    c.iter().fold(0.0_f64, |a, v| a.max(v.abs()))
+}
+
+/// Real roots of `p` (ascending, degree <= 10), unordered. Returns count.
+fn real_roots(p: &[f64; 11], roots: &mut [f64; 10]) -> usize {
+    let max_c = r_max(p);
+    if !(max_c.is_finite() && max_c > 0.0) {
+        return 0;
+    }
+    let mut n = 10;
+    while n > 0 && p[n].abs() <= LEAD_TOL * max_c {
+        n -= 1;
+    }
+    if n == 0 {
+        return 0;
+    }
+    if n == 10 {
+        if let Some(sturm) = Sturm10::new(p) {
+            return isolate_roots(&sturm, roots);
+        }
+    }
+    isolate_roots(&SturmGeneric::new(p, n), roots)
+}
+
+/// Bisection on Sturm counts until each interval holds one root, then
+/// [`polish_root`].
+fn isolate_roots<S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
+    let q = sturm.p0();
+    let n = sturm.degree();
+    let split = SplitPoly::new(q);
+    // Fujiwara's bound |z| <= 2 max_k |q_{n-k}|^(1/k) (q monic up to sign),
+    // rounded up to a power of two from the binary exponents (no powf):
+    // |q_{n-k}| < 2^(e + 1) gives |q_{n-k}|^(1/k) < 2^ceil((e + 1) / k).
+    let mut exp_max = i32::MIN;
+    for k in 1..=n {
+        let c = q[n - k].abs();
+        if c > 0.0 {
+            let e = binary_exponent(c) + 1;
+            exp_max = exp_max.max(e.div_euclid(k as i32) + i32::from(e.rem_euclid(k as i32) != 0));
+        }
+    }
+    let bound = if exp_max == i32::MIN {
+        1.0 // q = z^n: all roots at 0
+    } else {
+        2.0_f64.powi(exp_max.clamp(-1000, 1000) + 1).min(ROOT_LIMIT)
+    };
+
+    // Depth-first bisection. Each stacked interval holds at least one root,
+    // and they are disjoint, so ten slots suffice. Isolated simple roots are
+    // collected as brackets and polished together afterwards.
+    let mut stack = [(0.0, 0.0, 0, 0); 10];
+    let mut top = 0;
+    let (v_lo, v_hi) = (sturm.sign_changes(-bound), sturm.sign_changes(bound));
+    if v_lo - v_hi > 0 {
+        stack[0] = (-bound, bound, v_lo, v_hi);
+        top = 1;
+    }
+    let mut brackets = [Bracket::default(); 10];
+    let (mut n_brackets, mut n_direct) = (0, 0);
+    let mut evals = 0;
+    while top > 0 && n_brackets + n_direct < 10 {
+        top -= 1;
+        let (a, b, va, vb) = stack[top];
+        if va - vb == 1 {
+            let (fa, fb) = (split.eval(a), split.eval(b));
+            if fb == 0.0 {
+                roots[n_direct] = b;
+                n_direct += 1;
+                continue;
+            }
+            if (fa < 0.0) != (fb < 0.0) && fa != 0.0 {
+                brackets[n_brackets] = Bracket::new(&split, a, b, fa, fb);
+                n_brackets += 1;
+                continue;
+            }
+        }
+        // Several roots, or one without a sign change (even multiplicity).
+        let mid = 0.5 * (a + b);
+        if evals >= MAX_STURM_EVALS || !(mid > a && mid < b) || b - a <= 1e-14 * mid.abs() {
+            roots[n_direct] = mid;
+            n_direct += 1;
+            continue;
+        }
+        evals += 1;
+        let vm = sturm.sign_changes(mid);
+        // Intervals are (lo, hi]; inconsistent (negative) counts are dropped.
+        if vm - vb > 0 && top < 10 {
+            stack[top] = (mid, b, vm, vb);
+            top += 1;
+        }
+        if va - vm > 0 && top < 10 {
+            stack[top] = (a, mid, va, vm);
+            top += 1;
+        }
+    }
+    // Newton on all brackets in lockstep: the iterations of different roots
+    // are independent, so their latencies overlap.
+    let brackets = &mut brackets[..n_brackets];
+    for _ in 0..MAX_NEWTON_ITERS {
+        let mut active = false;
+        for br in brackets.iter_mut().filter(|br| !br.done) {
+            br.step(&split);
+            active = true;
+        }
+        if !active {
+            break;
+        }
+    }
+    for (root, br) in roots[n_direct..].iter_mut().zip(brackets.iter()) {
+        *root = br.x;
+    }
+    n_direct + n_brackets
+}
+
+/// `q` (degree <= 10) and `q'` split into even and odd parts in `y = x^2`,
+/// `q(x) = E(y) + x O(y)`: two short independent Horner chains per
+/// polynomial (in SIMD lanes) instead of one of length 11, which roughly
+/// halves the latency of each Newton iteration.
+struct SplitPoly {
+    /// `[q_2j, q_2j+1]`.
+    q: [[f64; 2]; 6],
+    /// `[d_2j, d_2j+1]` with `d_i = (i + 1) q_(i+1)`, the coefficients of `q'`.
+    dq: [[f64; 2]; 5],
+}
+
+impl SplitPoly {
+    fn new(q: &[f64; 11]) -> Self {
+        let mut d = [0.0; 10];
+        for i in 0..10 {
+            d[i] = (i + 1) as f64 * q[i + 1];
+        }
+        Self {
+            q: std::array::from_fn(|j| [q[2 * j], if j < 5 { q[2 * j + 1] } else { 0.0 }]),
+            dq: std::array::from_fn(|j| [d[2 * j], d[2 * j + 1]]),
+        }
+    }
+
+    #[inline(always)]
+    fn eval(&self, x: f64) -> f64 {
+        let y = x * x;
+        let mut v = [0.0; 2];
+        for c in self.q.iter().rev() {
+            v = [v[0] * y + c[0], v[1] * y + c[1]];
+        }
+        v[0] + x * v[1]
+    }
+
+    /// `(q(x), q'(x))`.
+    #[inline(always)]
+    fn eval_with_derivative(&self, x: f64) -> (f64, f64) {
+        let y = x * x;
+        let mut v = [0.0; 2];
+        let mut w = [0.0; 2];
+        for c in self.q.iter().rev() {
+            v = [v[0] * y + c[0], v[1] * y + c[1]];
+        }
+        for c in self.dq.iter().rev() {
+            w = [w[0] * y + c[0], w[1] * y + c[1]];
+        }
+        (v[0] + x * v[1], w[0] + x * w[1])
+    }
+}
+
+/// Newton's method for the root of `q` in a bracket `(a, b]` where `q`
+/// changes sign, safeguarded by bisection of the bracket.
+#[derive(Clone, Copy, Default)]
+struct Bracket {
+    /// `q(lo) < 0 < q(hi)` (either order).
+    lo: f64,
+    hi: f64,
+    x: f64,
+    f: f64,
+    df: f64,
+    dx: f64,
+    dx_old: f64,
+    done: bool,
+}
+
+impl Bracket {
+    fn new(q: &SplitPoly, a: f64, b: f64, fa: f64, fb: f64) -> Self {
+        let (lo, hi) = if fa < 0.0 { (a, b) } else { (b, a) };
+        // Start at the regula falsi point, kept away from the ends.
+        let w = (fa / (fa - fb)).clamp(0.05, 0.95);
+        let x = a + w * (b - a);
+        let (f, df) = q.eval_with_derivative(x);
+        Self {
+            lo,
+            hi,
+            x,
+            f,
+            df,
+            dx: (b - a).abs(),
+            dx_old: (b - a).abs(),
+            done: false,
+        }
+    }
+
+    /// One iteration; sets `done` on convergence.
+    #[inline(always)]
+    fn step(&mut self, q: &SplitPoly) {
+        let (x, f, df) = (self.x, self.f, self.df);
+        if f == 0.0 {
+            self.done = true;
+            return;
+        }
+        if f < 0.0 {
+            self.lo = x;
+        } else {
+            self.hi = x;
+        }
+        // Bisect when Newton would leave the bracket or is not halving the
+        // step (slow convergence far from the root).
+        let out_of_bracket = ((x - self.hi) * df - f) * ((x - self.lo) * df - f) > 0.0;
+        if out_of_bracket || (2.0 * f).abs() > (self.dx_old * df).abs() || !df.is_finite() {
+            self.dx_old = self.dx;
+            self.dx = 0.5 * (self.hi - self.lo);
+            self.x = self.lo + self.dx;
+            if self.x == x {
+                self.done = true;
+                return;
+            }
+        } else {
+            self.dx_old = self.dx;
+            self.dx = f / df;
+            self.x = x - self.dx;
+            // After a small Newton step the error is about its square.
+            if self.x == x || self.dx.abs() <= NEWTON_TOL * self.x.abs() {
+                self.done = true;
+                return;
+            }
+        }
+        (self.f, self.df) = q.eval_with_derivative(self.x);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::essential::essential_from_motion;
+    use nalgebra::Rotation3;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::StandardNormal;
+
+    fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
+        Vector3::new(
+            rng.sample(StandardNormal),
+            rng.sample(StandardNormal),
+            rng.sample(StandardNormal),
+        )
+        .normalize()
+    }
+
+    fn random_pose(rng: &mut ChaCha8Rng) -> RelPose {
+        let angle = rng.gen_range(0.0..30.0_f64).to_radians();
+        RelPose {
+            rotation: Rotation3::from_scaled_axis(unit(rng) * angle),
+            translation: unit(rng) * rng.gen_range(0.1..1.0),
+        }
+    }
+
+    /// Five points at 2..20 m all around the sphere and their bearings.
+    fn random_problem(
+        rng: &mut ChaCha8Rng,
+        pose: &RelPose,
+    ) -> ([Vector3<f64>; 5], [Vector3<f64>; 5]) {
+        let mut b_1 = [Vector3::zeros(); 5];
+        let mut b_2 = [Vector3::zeros(); 5];
+        for k in 0..5 {
+            let x_1 = unit(rng) * rng.gen_range(2.0..20.0);
+            b_1[k] = x_1.normalize();
+            b_2[k] = pose.transform(&x_1).normalize();
+        }
+        (b_1, b_2)
+    }
+
+    /// Rotation angle between two poses in degrees, accurate for tiny angles
+    /// (`||R_a - R_b||_F = 2 sqrt(2) sin(angle / 2)`), never NaN for proper rotations.
+    fn rotation_error_deg(a: &RelPose, b: &RelPose) -> f64 {
+        let d = (a.rotation.matrix() - b.rotation.matrix()).norm();
+        (2.0 * (d / (2.0 * std::f64::consts::SQRT_2)).min(1.0).asin()).to_degrees()
+    }
+
+    /// (rotation error, translation direction error) in degrees of the best
+    /// of the returned poses.
+    fn best_error(poses: &[RelPose], truth: &RelPose) -> (f64, f64) {
+        let truth = RelPose {
+            rotation: truth.rotation,
+            translation: truth.translation.normalize(),
+        };
+        poses
+            .iter()
+            .map(|p| {
+                (
+                    rotation_error_deg(p, &truth),
+                    p.translation_dir_error_deg(&truth),
+                )
+            })
+            .fold((f64::INFINITY, f64::INFINITY), |best, e| {
+                if e.0.max(e.1) < best.0.max(best.1) {
+                    e
+                } else {
+                    best
+                }
+            })
+    }
+
+    fn quantile(v: &mut [f64], q: f64) -> f64 {
+        v.sort_by(f64::total_cmp);
+        v[((v.len() - 1) as f64 * q).round() as usize]
+    }
+
+    #[test]
+    fn explicit_products_match_index_tables() {
+        let mut rng = ChaCha8Rng::seed_from_u64(19);
+        for _ in 0..10 {
+            let a: Lin = [0; 4].map(|_| rng.gen_range(-1.0..1.0));
+            let b: Lin = [0; 4].map(|_| rng.gen_range(-1.0..1.0));
+            let q: Quad = [0; 10].map(|_| rng.gen_range(-1.0..1.0));
+            let mut want_q = [0.0; 10];
+            let mut want_c = [0.0; 20];
+            for i in 0..4 {
+                for j in 0..4 {
+                    want_q[LIN_LIN[i][j]] += a[i] * b[j];
+                }
+            }
+            for i in 0..10 {
+                for j in 0..4 {
+                    want_c[QUAD_LIN[i][j]] += q[i] * b[j];
+                }
+            }
+            let got_q = mul_lin_lin(&a, &b);
+            for (g, w) in got_q.iter().zip(&want_q) {
+                assert!((g - w).abs() < 1e-15);
+            }
+            // Lane 1 carries (q, b), lane 0 zeros.
+            let q2: Pair<10> = std::array::from_fn(|n| [0.0, q[n]]);
+            let b2: Pair<4> = std::array::from_fn(|n| [0.0, b[n]]);
+            let got_c = mul_quad_lin2(&q2, &b2);
+            for (g, w) in got_c.iter().zip(&want_c) {
+                assert!((g[1] - w).abs() < 1e-15 && g[0] == 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn refinement_converges_to_the_true_essential_matrix() {
+        let mut rng = ChaCha8Rng::seed_from_u64(18);
+        for _ in 0..100 {
+            let pose = random_pose(&mut rng);
+            let (b_1, b_2) = random_problem(&mut rng, &pose);
+            let Some(basis) = null_space(&b_1, &b_2) else {
+                panic!("no null space");
+            };
+            // The true E lies in the null space: its unit coefficients.
+            let e_true = essential_from_motion(&pose).normalize();
+            let a_true = Vector4::from_fn(|n, _| {
+                (0..9)
+                    .map(|k| basis[n][k] * e_true[(k / 3, k % 3)])
+                    .sum::<f64>()
+            });
+            assert!((a_true.norm() - 1.0).abs() < 1e-12);
+            let noise = Vector4::from_fn(|_, _| rng.gen_range(-1e-4..1e-4));
+            let a = refine_coefficients(&basis, &(a_true + noise).normalize());
+            let err = (a - a_true).norm().min((a + a_true).norm());
+            assert!(err < 1e-10, "refined coefficient error {err}");
+            assert!(essential_residual(&combine(&basis, &a)).norm() < 1e-13);
+        }
+    }
+
+    #[test]
+    fn index_tables_are_consistent() {
+        for i in 0..4 {
+            for j in 0..4 {
+                assert_eq!(QUAD_EXP[LIN_LIN[i][j]], product_exp(LIN_EXP[i], LIN_EXP[j]));
+            }
+        }
+        for i in 0..10 {
+            for j in 0..4 {
+                assert_eq!(
+                    CUBIC_EXP[QUAD_LIN[i][j]],
+                    product_exp(QUAD_EXP[i], LIN_EXP[j])
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn split_evaluation_matches_horner() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for _ in 0..100 {
+            let q: [f64; 11] = std::array::from_fn(|_| rng.gen_range(-1.0..1.0));
+            let d: [f64; 10] = std::array::from_fn(|i| (i + 1) as f64 * q[i + 1]);
+            let split = SplitPoly::new(&q);
+            let x = rng.gen_range(-3.0..3.0);
+            let (f, df) = split.eval_with_derivative(x);
+            let scale = 3.0_f64.powi(10) * 10.0;
+            assert!((f - horner(&q, x)).abs() < 1e-14 * scale);
+            assert!((df - horner(&d, x)).abs() < 1e-14 * scale * 10.0);
+            assert_eq!(f, split.eval(x));
+        }
+    }
+
+    #[test]
+    fn real_roots_of_known_polynomials() {
+        // (z - 1)(z + 2)(z - 0.5)(z - 3)(z + 7)(z^2 + 1)(z - 10)(z + 0.1)(z - 0.1001)
+        let real = [1.0, -2.0, 0.5, 3.0, -7.0, 10.0, -0.1, 0.1001];
+        let mut p = [0.0; 11];
+        p[0] = 1.0;
+        let mut deg = 0;
+        let mut mul = |r: &[f64]| {
+            // Multiply p by (sum r_i z^i).
+            let mut out = [0.0; 11];
+            for i in 0..=deg {
+                for (j, c) in r.iter().enumerate() {
+                    out[i + j] += p[i] * c;
+                }
+            }
+            deg += r.len() - 1;
+            p = out;
+        };
+        for &r in &real {
+            mul(&[-r, 1.0]);
+        }
+        mul(&[1.0, 0.0, 1.0]);
+        let mut roots = [0.0; 10];
+        let n = real_roots(&p, &mut roots);
+        assert_eq!(n, real.len());
+        let mut got = roots[..n].to_vec();
+        got.sort_by(f64::total_cmp);
+        let mut want = real.to_vec();
+        want.sort_by(f64::total_cmp);
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-10 * w.abs().max(1.0), "{g} vs {w}");
+        }
+        // No real roots.
+        let mut p = [0.0; 11];
+        p[0] = 1.0;
+        p[10] = 1.0;
+        assert_eq!(real_roots(&p, &mut roots), 0);
+        // Zero polynomial and NaN.
+        assert_eq!(real_roots(&[0.0; 11], &mut roots), 0);
+        assert_eq!(real_roots(&[f64::NAN; 11], &mut roots), 0);
+    }
+
+    #[test]
+    fn returned_essentials_satisfy_all_constraints() {
+        let mut rng = ChaCha8Rng::seed_from_u64(20);
+        let mut out = [Matrix3::zeros(); MAX_SOLUTIONS];
+        let mut counts = [0_usize; MAX_SOLUTIONS + 1];
+        let mut residuals = Vec::new();
+        for _ in 0..1000 {
+            let pose = random_pose(&mut rng);
+            let (b_1, b_2) = random_problem(&mut rng, &pose);
+            let n = essential_5pt(&b_1, &b_2, &mut out);
+            counts[n] += 1;
+            for e in &out[..n] {
+                assert!((e.norm() - std::f64::consts::SQRT_2).abs() < 1e-12);
+                // In the null space by construction.
+                for (p, q) in b_1.iter().zip(&b_2) {
+                    assert!(q.dot(&(e * p)).abs() < 1e-12, "epipolar residual");
+                }
+                let trace = 2.0 * e * e.transpose() * e - (e * e.transpose()).trace() * e;
+                residuals.push(e.determinant().abs().max(trace.norm()));
+            }
+        }
+        let (r50, r99, rmax) = (
+            quantile(&mut residuals, 0.5),
+            quantile(&mut residuals, 0.99),
+            quantile(&mut residuals, 1.0),
+        );
+        eprintln!("solution counts {counts:?}; essential residual median {r50:.1e} p99 {r99:.1e} max {rmax:.1e}");
+        // Real roots come in even numbers (0, 2, ..., 10).
+        assert!(
+            counts.iter().skip(1).step_by(2).sum::<usize>() < 10,
+            "odd counts {counts:?}"
+        );
+        assert!(counts[0] < 10, "no solution in {} trials", counts[0]);
+        assert!(
+            r50 < 1e-13 && r99 < 1e-9 && rmax < 1e-4,
+            "{r50} {r99} {rmax}"
+        );
+    }
+
+    #[test]
+    fn exact_on_noise_free_data_10000_trials() {
+        let trials = if cfg!(debug_assertions) { 500 } else { 10_000 };
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+        let mut essentials = [Matrix3::zeros(); MAX_SOLUTIONS];
+        let (mut rot_err, mut tr_err, mut e_err) = (Vec::new(), Vec::new(), Vec::new());
+        let mut backward = 0;
+        for _ in 0..trials {
+            let pose = random_pose(&mut rng);
+            let (b_1, b_2) = random_problem(&mut rng, &pose);
+            backward += b_1.iter().chain(&b_2).filter(|b| b.z < 0.0).count();
+            let n = relpose_5pt(&b_1, &b_2, &mut poses);
+            let (r, t) = best_error(&poses[..n], &pose);
+            rot_err.push(r);
+            tr_err.push(t);
+            // The true E is among the essential matrices.
+            let e_true = essential_from_motion(&pose).normalize();
+            let n_e = essential_5pt(&b_1, &b_2, &mut essentials);
+            let best_e = essentials[..n_e]
+                .iter()
+                .map(|e| {
+                    let e = e.normalize();
+                    (e - e_true).norm().min((e + e_true).norm())
+                })
+                .fold(f64::INFINITY, f64::min);
+            e_err.push(best_e);
+        }
+        let ok = rot_err
+            .iter()
+            .zip(&tr_err)
+            .filter(|(r, t)| **r < 1e-6 && **t < 1e-6)
+            .count();
+        let rate = ok as f64 / trials as f64;
+        eprintln!(
+            "exactness: {ok}/{trials} = {:.4}; rotation err deg median {:.2e} p99 {:.2e} max {:.2e}; \
+             translation err deg median {:.2e} p99 {:.2e} max {:.2e}; E err median {:.2e} max {:.2e}",
+            rate,
+            quantile(&mut rot_err, 0.5),
+            quantile(&mut rot_err, 0.99),
+            quantile(&mut rot_err, 1.0),
+            quantile(&mut tr_err, 0.5),
+            quantile(&mut tr_err, 0.99),
+            quantile(&mut tr_err, 1.0),
+            quantile(&mut e_err, 0.5),
+            quantile(&mut e_err, 1.0),
+        );
+        assert!(rate >= 0.99, "success rate {rate}");
+        assert!(quantile(&mut rot_err, 0.5) < 1e-9);
+        assert!(backward > trials * 4, "backward bearings exercised");
+    }
+
+    #[test]
+    fn backward_looking_cameras() {
+        // Both cameras look backwards (all bearings have z < 0), moving
+        // forward along +z and sideways.
+        let mut rng = ChaCha8Rng::seed_from_u64(22);
+        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+        let mut ok = 0;
+        for _ in 0..200 {
+            let pose = RelPose {
+                rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.2),
+                translation: Vector3::new(rng.gen_range(-0.3..0.3), 0.1, 1.0),
+            };
+            let mut b_1 = [Vector3::zeros(); 5];
+            let mut b_2 = [Vector3::zeros(); 5];
+            let mut k = 0;
+            while k < 5 {
+                let dir = Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), -1.0);
+                let x_1 = dir.normalize() * rng.gen_range(4.0..20.0);
+                let x_2 = pose.transform(&x_1);
+                if x_2.z / x_2.norm() > -0.3 {
+                    continue;
+                }
+                b_1[k] = x_1.normalize();
+                b_2[k] = x_2.normalize();
+                k += 1;
+            }
+            let n = relpose_5pt(&b_1, &b_2, &mut poses);
+            let (r, t) = best_error(&poses[..n], &pose);
+            if r < 1e-6 && t < 1e-6 {
+                ok += 1;
+            }
+        }
+        assert!(ok >= 196, "backward cameras: {ok}/200 exact");
+    }
+
+    #[test]
+    fn noisy_accuracy() {
+        // Bearing noise of 0.1 and 1 mrad (1 mrad ~ 0.06 deg, about half a
+        // pixel). The best solution's error must be small and scale linearly
+        // with the noise (the solver adds no error of its own).
+        let trials = if cfg!(debug_assertions) { 200 } else { 2000 };
+        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+        let mut medians = Vec::new();
+        for sigma in [1e-4, 1e-3] {
+            let mut rng = ChaCha8Rng::seed_from_u64(23);
+            let (mut rot_err, mut tr_err) = (Vec::new(), Vec::new());
+            let mut empty = 0;
+            for _ in 0..trials {
+                let pose = RelPose {
+                    rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.3),
+                    translation: unit(&mut rng),
+                };
+                let (mut b_1, mut b_2) = random_problem(&mut rng, &pose);
+                for b in b_1.iter_mut().chain(b_2.iter_mut()) {
+                    let n: Vector3<f64> = Vector3::new(
+                        rng.sample(StandardNormal),
+                        rng.sample(StandardNormal),
+                        rng.sample(StandardNormal),
+                    );
+                    *b = (*b + n * sigma).normalize();
+                }
+                let n = relpose_5pt(&b_1, &b_2, &mut poses);
+                if n == 0 {
+                    // Noise can push a low-parallax point behind a camera.
+                    empty += 1;
+                    continue;
+                }
+                let (r, t) = best_error(&poses[..n], &pose);
+                rot_err.push(r);
+                tr_err.push(t);
+            }
+            let empty_rate = empty as f64 / trials as f64;
+            assert!(
+                empty_rate < 0.15,
+                "no solution in {empty} of {trials} trials"
+            );
+            let (r50, t50) = (quantile(&mut rot_err, 0.5), quantile(&mut tr_err, 0.5));
+            let (r90, t90) = (quantile(&mut rot_err, 0.9), quantile(&mut tr_err, 0.9));
+            eprintln!(
+                "noisy ({sigma} rad): rotation deg median {r50:.4} p90 {r90:.4}; \
+                 translation deg median {t50:.3} p90 {t90:.3}; no solution {empty_rate:.3}"
+            );
+            medians.push((r50, t50));
+            // Limits at about twice the observed values (the tail comes from
+            // ill-conditioned random five-point configurations).
+            let (r_lim, t_lim) = (1000.0 * sigma, 4000.0 * sigma);
+            assert!(r50 < r_lim && r90 < 10.0 * r_lim, "rotation {r50} {r90}");
+            assert!(t50 < t_lim && t90 < 10.0 * t_lim, "translation {t50} {t90}");
+        }
+        let (rot_ratio, tr_ratio) = (medians[1].0 / medians[0].0, medians[1].1 / medians[0].1);
+        assert!(
+            (5.0..20.0).contains(&rot_ratio),
+            "rotation error scaling {rot_ratio}"
+        );
+        assert!(
+            (5.0..20.0).contains(&tr_ratio),
+            "translation error scaling {tr_ratio}"
+        );
+    }
+
+    #[test]
+    fn degenerate_input_returns_no_solution_without_panicking() {
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+        let mut es = [Matrix3::zeros(); MAX_SOLUTIONS];
+        let pose = random_pose(&mut rng);
+        let (b_1, b_2) = random_problem(&mut rng, &pose);
+
+        let mut nan = b_1;
+        nan[2].x = f64::NAN;
+        assert_eq!(essential_5pt(&nan, &b_2, &mut es), 0);
+        assert_eq!(relpose_5pt(&b_1, &nan, &mut poses), 0);
+        let mut inf = b_2;
+        inf[4].z = f64::INFINITY;
+        assert_eq!(relpose_5pt(&b_1, &inf, &mut poses), 0);
+        let mut zero = b_1;
+        zero[0] = Vector3::zeros();
+        assert_eq!(relpose_5pt(&zero, &b_2, &mut poses), 0);
+        // All five points identical, and two coincident correspondences.
+        assert_eq!(relpose_5pt(&[b_1[0]; 5], &[b_2[0]; 5], &mut poses), 0);
+        let (mut c_1, mut c_2) = (b_1, b_2);
+        c_1[3] = c_1[1];
+        c_2[3] = c_2[1];
+        assert_eq!(essential_5pt(&c_1, &c_2, &mut es), 0);
+        // Pure rotation (t = 0): any result is acceptable, but no panic and
+        // bounded output; and the same with tiny translations.
+        for scale in [0.0, 1e-12, 1e-6] {
+            for _ in 0..50 {
+                let pose = RelPose {
+                    rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.4),
+                    translation: unit(&mut rng) * scale,
+                };
+                let (b_1, b_2) = random_problem(&mut rng, &pose);
+                assert!(relpose_5pt(&b_1, &b_2, &mut poses) <= MAX_SOLUTIONS);
+                let n = essential_5pt(&b_1, &b_2, &mut es);
+                assert!(es[..n].iter().all(|e| e.iter().all(|v| v.is_finite())));
+            }
+        }
+        // Non-unit bearings are fine (scale does not matter).
+        let scaled_1 = b_1.map(|b| b * 3.0);
+        let n = relpose_5pt(&scaled_1, &b_2, &mut poses);
+        let (r, t) = best_error(&poses[..n], &pose);
+        assert!(r < 1e-6 && t < 1e-6);
+    }
+
+    #[test]
+    fn arbitrary_input_never_panics() {
+        // Random directions with extreme scales, repeated and antipodal
+        // points, collinear and coplanar bearings: bounded, finite output.
+        let mut rng = ChaCha8Rng::seed_from_u64(25);
+        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+        let mut es = [Matrix3::zeros(); MAX_SOLUTIONS];
+        let trials = if cfg!(debug_assertions) { 300 } else { 3000 };
+        for trial in 0..trials {
+            let mut b = [Vector3::zeros(); 10];
+            for (k, v) in b.iter_mut().enumerate() {
+                let scale = 10f64.powi(rng.gen_range(-11..150));
+                *v = match (trial + k) % 7 {
+                    0 => unit(&mut rng) * scale,
+                    1 => Vector3::new(1.0, 0.0, 0.0) * scale,
+                    2 => Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0),
+                    _ => unit(&mut rng),
+                };
+            }
+            if trial % 5 == 0 {
+                b[3] = -b[1];
+            }
+            let b_1 = [b[0], b[1], b[2], b[3], b[4]];
+            let b_2 = [b[5], b[6], b[7], b[8], b[9]];
+            let n = essential_5pt(&b_1, &b_2, &mut es);
+            assert!(n <= MAX_SOLUTIONS);
+            assert!(es[..n].iter().all(|e| e.iter().all(|v| v.is_finite())));
+            let n = relpose_5pt(&b_1, &b_2, &mut poses);
+            assert!(poses[..n].iter().all(|p| {
+                p.translation.iter().all(|v| v.is_finite())
+                    && p.rotation.matrix().iter().all(|v| v.is_finite())
+            }));
+        }
+    }
+}

@@ -12,7 +12,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
 
-use crate::config::{Config, Rig};
+use crate::config::{Config, RefineKind, Rig};
 use crate::experiment::report::Stats;
 use crate::geometry::rig_motion::RigMotionEstimator;
 use crate::sim::hallway::{observe, relative_motion, Hallway, ObserveOptions};
@@ -27,30 +27,49 @@ pub struct EstimatorBench {
     pub correspondences: usize,
     pub outlier_ratio: f64,
     pub noise_px: f64,
+    /// The configured refinement.
+    pub refine: RefineKind,
     pub ms: Stats,
     pub rot_err_deg: Stats,
     pub tdir_err_deg: Stats,
     pub failures: usize,
+    /// The other refinement on the same problems, for comparison.
+    pub alternative: Option<(RefineKind, Stats, Stats)>,
 }
 
 impl EstimatorBench {
     pub fn to_json(&self) -> Value {
-        json!({
+        let mut v = json!({
             "correspondences": self.correspondences,
             "outlier_ratio": self.outlier_ratio,
             "noise_px": self.noise_px,
             "ms_median": self.ms.median,
             "rot_err_deg_median": self.rot_err_deg.median,
             "tdir_err_deg_median": self.tdir_err_deg.median,
-        })
+            "refine": refine_name(self.refine),
+        });
+        if let Some((kind, ms, rot)) = &self.alternative {
+            v[format!("{}_ms_median", refine_name(*kind))] = json!(ms.median);
+            v[format!("{}_rot_err_deg_median", refine_name(*kind))] = json!(rot.median);
+        }
+        v
     }
 
     pub fn to_table(&self) -> String {
+        let alt = match &self.alternative {
+            Some((kind, ms, rot)) => format!(
+                "\n  with refine = \"{}\": time median {:.3} ms, rotation median {:.4} deg",
+                refine_name(*kind),
+                ms.median,
+                rot.median
+            ),
+            None => String::new(),
+        };
         format!(
             "estimator: {} correspondences, {:.0}% outliers, {} px noise, {} problems ({} failed)\n  \
              time       median {:.3} ms  (mean {:.3})\n  \
              rotation   median {:.4} deg (mean {:.4})\n  \
-             t direction median {:.4} deg (mean {:.4})",
+             t direction median {:.4} deg (mean {:.4}){}",
             self.correspondences,
             self.outlier_ratio * 100.0,
             self.noise_px,
@@ -62,6 +81,7 @@ impl EstimatorBench {
             self.rot_err_deg.mean,
             self.tdir_err_deg.median,
             self.tdir_err_deg.mean,
+            alt,
         )
     }
 }
@@ -80,6 +100,14 @@ pub fn estimator(cfg: &Config, problems: usize, seed: u64) -> Result<EstimatorBe
     };
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut est = RigMotionEstimator::new(&cfg.estimator, &rig);
+    let alt_kind = match cfg.estimator.refine {
+        RefineKind::Sphere => RefineKind::Generalized,
+        RefineKind::Generalized => RefineKind::Sphere,
+    };
+    let mut alt_cfg = cfg.estimator.clone();
+    alt_cfg.refine = alt_kind;
+    let mut alt = RigMotionEstimator::new(&alt_cfg, &rig);
+    let (mut alt_ms, mut alt_rot) = (Vec::new(), Vec::new());
     let (mut ms, mut rot, mut tdir) = (Vec::new(), Vec::new(), Vec::new());
     let mut failures = 0;
     let mut n_corr = 0;
@@ -104,6 +132,13 @@ pub fn estimator(cfg: &Config, problems: usize, seed: u64) -> Result<EstimatorBe
             }
             Err(_) => failures += 1,
         }
+        let t0 = Instant::now();
+        let r = alt.estimate(&obs.b_1, &obs.b_2, &obs.cam);
+        let dt = t0.elapsed().as_secs_f64() * 1e3;
+        if let Ok(m) = r {
+            alt_ms.push(dt);
+            alt_rot.push(m.pose.rotation_error_deg(&truth));
+        }
     }
     Ok(EstimatorBench {
         correspondences: n_corr,
@@ -113,5 +148,14 @@ pub fn estimator(cfg: &Config, problems: usize, seed: u64) -> Result<EstimatorBe
         rot_err_deg: Stats::of(&rot),
         tdir_err_deg: Stats::of(&tdir),
         failures,
+        refine: cfg.estimator.refine,
+        alternative: Some((alt_kind, Stats::of(&alt_ms), Stats::of(&alt_rot))),
     })
+}
+
+fn refine_name(kind: RefineKind) -> &'static str {
+    match kind {
+        RefineKind::Sphere => "sphere",
+        RefineKind::Generalized => "generalized",
+    }
 }

@@ -120,10 +120,12 @@ pub enum ErrorKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum RefineKind {
-    /// LM on the spherical model only (the paper).
-    Sphere,
-    /// Then LM with the true camera offsets (removes the sphere's bias).
+    /// LM on the spherical model only (the paper): the onboard default,
+    /// within the frame budget (see `spherevo bench`).
     #[default]
+    Sphere,
+    /// Then LM with the true camera offsets (removes the sphere's bias; about
+    /// twice the estimator's time).
     Generalized,
 }
 
@@ -155,7 +157,7 @@ impl Default for EstimatorConfig {
             ransac_max_iterations: 1000,
             ransac_min_iterations: 10,
             error: ErrorKind::Angular,
-            refine: RefineKind::Generalized,
+            refine: RefineKind::Sphere,
             min_inliers: 30,
             initial_baseline_m: 1.0,
             seed: 42,

@@ -19,9 +19,14 @@ use crate::geometry::ransac::{
 };
 use crate::geometry::refine_generalized::GeneralizedRefineOptions;
 use crate::geometry::relpose_gyro::translation_given_rotation;
-use crate::geometry::rig_motion::{refine_generalized_reclassify, GENERALIZED_ROUNDS};
+use crate::geometry::rig_motion::refine_generalized_reclassify;
 use crate::geometry::RelPose;
 use crate::sim::hallway::Observations;
+
+/// Re-classification rounds of `sphere_refined` offline (the onboard
+/// estimator uses fewer, for its time budget): as many as the `generalized`
+/// baseline's final rounds, so the two differ only in their hypotheses.
+const EXPERIMENT_ROUNDS: usize = 5;
 
 /// Reusable estimators for one worker thread.
 pub struct Estimators {
@@ -99,7 +104,7 @@ impl Estimators {
             centres,
             &mut self.mask,
             self.threshold_rad,
-            GENERALIZED_ROUNDS,
+            EXPERIMENT_ROUNDS,
             &GeneralizedRefineOptions::default(),
         )
         .ok()?;

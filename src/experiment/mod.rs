@@ -111,7 +111,13 @@ pub fn run(
     let hallway = Hallway::default();
     let (x_name, rows) = match name {
         ExperimentName::Rotation | ExperimentName::Translation => {
-            let xs = [0.0, 0.25, 0.5, 1.0, 1.5, 2.0];
+            // Translation starts above zero noise: there the front camera alone is exact
+            // (it sits at the rig centre) while the sphere model keeps its bias (see `rotation`).
+            let xs: &[f64] = if name == ExperimentName::Rotation {
+                &[0.0, 0.25, 0.5, 1.0, 1.5, 2.0]
+            } else {
+                &[0.25, 0.5, 1.0, 1.5, 2.0]
+            };
             let rows = xs
                 .iter()
                 .enumerate()
@@ -381,33 +387,25 @@ pub fn calibrate_from_motions(
     let points = hallway.points(rng);
     let mut est = Estimators::new(threshold_rad(rig, noise_px), seed);
     let ncam = rig.cameras.len();
-    let mut a = Vec::with_capacity(measurements);
-    let mut b: Vec<Vec<Rotation3<f64>>> = vec![Vec::with_capacity(measurements); ncam];
+    // Per camera k: (A_i, B_i) of the measurements where both the reference
+    // camera and camera k produced a motion, each from its own images only.
+    let mut meas: Vec<Vec<(Rotation3<f64>, Rotation3<f64>)>> =
+        vec![Vec::with_capacity(measurements); ncam];
     for _ in 0..measurements {
         let t = simulate(rig, rig, &points, spec, noise_px, rng);
-        let motions: Vec<Option<_>> = (0..ncam)
-            .map(|k| est.single_camera(&t.obs, k as u8))
-            .collect();
-        // A measurement needs the reference camera and the camera calibrated.
-        let Some(m0) = motions[0] else { continue };
-        a.push(m0.rotation);
-        for k in 1..ncam {
-            b[k].push(motions[k].map_or(
-                Rotation3::from_scaled_axis(Vector3::new(f64::NAN, 0.0, 0.0)),
-                |m| m.rotation,
-            ));
+        let Some(m0) = est.single_camera(&t.obs, 0) else {
+            continue;
+        };
+        for (k, mk) in meas.iter_mut().enumerate().skip(1) {
+            if let Some(m) = est.single_camera(&t.obs, k as u8) {
+                mk.push((m0.rotation, m.rotation));
+            }
         }
     }
     (1..ncam)
         .map(|k| {
-            // Drop the measurements where camera k failed.
-            let (ak, bk): (Vec<_>, Vec<_>) = a
-                .iter()
-                .zip(&b[k])
-                .filter(|(_, bi)| bi.matrix().iter().all(|v| v.is_finite()))
-                .map(|(ai, bi)| (*ai, *bi))
-                .unzip();
-            match calibrate_rotation(&ak, &bk) {
+            let (a, b): (Vec<_>, Vec<_>) = meas[k].iter().copied().unzip();
+            match calibrate_rotation(&a, &b) {
                 Ok((x, _)) => rotation_angle_between_deg(&x, &rig.cameras[k].r_rig_cam),
                 Err(_) => f64::NAN,
             }
@@ -439,4 +437,55 @@ fn calib_row(
     });
     let names: Vec<String> = rig.cameras.iter().skip(1).map(|c| c.name.clone()).collect();
     row_from(x, &names, &per_trial)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mean_of(report: &Report, x: f64, method: &str) -> f64 {
+        let row = report.rows.iter().find(|r| r.x == x).expect("row");
+        row.methods
+            .iter()
+            .find(|(n, _)| n == method)
+            .expect("method")
+            .1
+            .mean
+    }
+
+    #[test]
+    fn rotation_experiment_shows_the_sphere_advantage() {
+        let rig = RigConfig::builtin_uav();
+        let r = run(ExperimentName::Rotation, &rig, 12, 3, 2).unwrap();
+        assert_eq!(r.rows.len(), 6);
+        // At 1 px the spherical model beats the single camera clearly.
+        assert!(mean_of(&r, 1.0, "sphere") < 0.5 * mean_of(&r, 1.0, "single"));
+        // Noise-free: the single central camera is exact, the sphere model
+        // carries its small bias, the offset-aware refinement removes it.
+        assert!(mean_of(&r, 0.0, "single") < 1e-6);
+        assert!(mean_of(&r, 0.0, "sphere") > 1e-3);
+        assert!(mean_of(&r, 0.0, "sphere_refined") < 1e-4);
+        let j = r.to_json();
+        assert_eq!(j["experiment"], "rotation");
+        assert!(j["rows"][3]["sphere"]["median"].is_number());
+    }
+
+    #[test]
+    fn calibration_improves_with_measurements() {
+        let rig = RigConfig::builtin_uav();
+        let r = run(ExperimentName::CalibMeasurements, &rig, 4, 5, 2).unwrap();
+        for cam in ["side", "rear"] {
+            let few = mean_of(&r, 5.0, cam);
+            let many = mean_of(&r, 100.0, cam);
+            assert!(many < few, "{cam}: {many} !< {few}");
+            assert!(many < 1.0, "{cam}: {many}");
+        }
+    }
+
+    #[test]
+    fn a_one_camera_rig_is_refused() {
+        let mut rig = RigConfig::builtin_uav();
+        rig.cameras.truncate(1);
+        assert!(run(ExperimentName::Rotation, &rig, 2, 1, 1).is_err());
+    }
 }

@@ -86,6 +86,7 @@ use crate::geometry::refine_generalized::{
     refine_generalized, GeneralizedEstimate, GeneralizedRefineOptions,
 };
 use crate::geometry::relpose_5pt::{self, relpose_5pt};
+use crate::geometry::triangulate::triangulate_depths;
 use crate::geometry::{bearing_is_valid, EstimateError, RelPose};
 
 /// Options of the estimators (one struct for both; `error` only applies to
@@ -649,6 +650,35 @@ impl Verifier for RotationOnlyVerifier {
     }
 }
 
+/// `pose` or `pose` with its translation reversed, whichever puts more of
+/// the inliers in front of both views (positive triangulated depths). Both
+/// share the essential matrix up to sign, so the refinement cannot tell them
+/// apart; only cheirality can, and it is decided by all inliers.
+pub fn majority_cheirality(pose: &RelPose, data: &BearingSoa, mask: &[bool]) -> RelPose {
+    let flipped = RelPose {
+        rotation: pose.rotation,
+        translation: -pose.translation,
+    };
+    let (mut front, mut back) = (0usize, 0usize);
+    for ((p, q), &m) in data.b_1().iter().zip(data.b_2()).zip(mask) {
+        if !m {
+            continue;
+        }
+        if let Some((l1, l2)) = triangulate_depths(pose, p, q) {
+            if l1 > 0.0 && l2 > 0.0 {
+                front += 1;
+            } else if l1 < 0.0 && l2 < 0.0 {
+                back += 1;
+            }
+        }
+    }
+    if back > front {
+        flipped
+    } else {
+        *pose
+    }
+}
+
 /// Model selection between the essential model and a pure rotation by
 /// Torr's Geometric Robust Information Criterion (GRIC, 1998):
 ///
@@ -849,7 +879,9 @@ impl CentralRelposeEstimator {
 
         // Pure-rotation check against a rotation-only fit of the inliers.
         let thr_sq = params.thr_sq;
-        let mut pose = ess.model;
+        // The translation's sign comes from the minimal sample's cheirality;
+        // with a short baseline that sample can vote wrong, so all inliers vote.
+        let mut pose = majority_cheirality(&ess.model, &self.data, self.engine.best_mask());
         let mut num_inliers = ess.num_inliers;
         let mut cost = ess.cost;
         let mut pure_rotation = false;
@@ -1707,5 +1739,28 @@ pub(crate) mod tests {
             est.estimate(&s.b_1, &s.b_2, &bad_cam, &cs),
             Err(EstimateError::TooFewPoints { got: 0, .. })
         ));
+    }
+
+    #[test]
+    fn translation_sign_is_decided_by_all_inliers() {
+        // Points all around the rig, a short forward step.
+        let truth = RelPose {
+            rotation: nalgebra::Rotation3::from_scaled_axis(Vector3::new(0.01, -0.02, 0.005)),
+            translation: Vector3::new(0.0, 0.0, 1.0),
+        };
+        let mut data = BearingSoa::with_capacity(64);
+        for i in 0..64 {
+            let a = i as f64 * 0.7;
+            let x_1 = Vector3::new(a.cos() * 6.0, (a * 1.3).sin() * 3.0, (a * 0.9).sin() * 6.0);
+            let x_2 = truth.transform(&x_1);
+            data.push(x_1.normalize(), x_2.normalize());
+        }
+        let mask = vec![true; 64];
+        let flipped = RelPose {
+            translation: -truth.translation,
+            ..truth
+        };
+        assert_eq!(majority_cheirality(&flipped, &data, &mask), truth);
+        assert_eq!(majority_cheirality(&truth, &data, &mask), truth);
     }
 }

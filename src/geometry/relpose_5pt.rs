@@ -67,7 +67,8 @@
 //!
 //! On noise-free random scenes (points all around the sphere) the best
 //! solution is exact to ~1e-12 degree in the median, and within 1e-6 degree
-//! in 99.98% of problems (see the tests).
+//! in 99.9% of problems (99.88-99.95% over three seeds of 10,000; the rest
+//! are ill-conditioned configurations, errors up to ~1e-5 degree).
 // Index arithmetic mirrors the equations; `!(a > b)` deliberately rejects NaN.
 #![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
 

@@ -159,19 +159,23 @@ pub fn refine_generalized_reclassify(
         init_translation: false,
         ..*opts
     };
-    for _ in 1..rounds.max(1) {
+    for round in 1..rounds.max(1) {
+        // The first re-classifications are looser: the sphere model's bias
+        // may have rejected good points that the generalized fit explains.
+        let widen = (rounds - round).min(2) as f64;
+        let round_thr_sq = thr_sq * (1.0 + widen) * (1.0 + widen);
         let mut changed = 0usize;
         let mut count = 0usize;
         for i in 0..b_1.len() {
             let Some(c) = centres_rig.get(usize::from(cam[i])) else {
                 continue;
             };
-            let inlier = generalized_error_sq(&est.pose, &b_1[i], c, &b_2[i], c) <= thr_sq;
+            let inlier = generalized_error_sq(&est.pose, &b_1[i], c, &b_2[i], c) <= round_thr_sq;
             changed += usize::from(inlier != mask[i]);
             count += usize::from(inlier);
             mask[i] = inlier;
         }
-        if changed == 0 || count < 6 {
+        if (changed == 0 && widen == 0.0) || count < 6 {
             break;
         }
         est = refine_generalized(&est.pose, b_1, b_2, cam, centres_rig, Some(mask), &later)?;

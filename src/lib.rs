@@ -6,6 +6,7 @@
 //! settings) -> `sim` (simulated scenes) -> `geometry` (camera models,
 //! solvers, robust estimation, calibration) -> `experiment` / `bench`
 //! (the paper's figures and the stage timings).
+pub mod bag;
 pub mod bench;
 pub mod config;
 pub mod experiment;

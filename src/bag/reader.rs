@@ -1,0 +1,1989 @@
+//! [`BagReader`]: opens a bag, checks that it describes itself, and streams
+//! its frame sets ([`FrameSets`]).
+//!
+//! Opening reads only the ends of the file: the start magic, the footer, the
+//! summary section (CRC-checked, then parsed record by record after checking
+//! that each record fits) and the `rig.toml` attachment that the summary's
+//! attachment index points to. Every offset and length taken from the file is
+//! checked against the file's size before it is used. The channels are then
+//! checked against the rig: `/cam{i}/image` for every camera `i`, no more,
+//! with the `foxglove.RawImage` protobuf schema (field numbers and types
+//! verified, see [`proto::check_schema`]).
+//!
+//! Iterating streams the chunks in log-time order of their first message, one
+//! chunk at a time through `mcap`'s sans-io `LinearReader` (which decompresses
+//! and checks the chunk's CRC), and merges messages by `(log time, chunk,
+//! position)`: a message is released once no chunk still to be read can hold
+//! an earlier one, so overlapping chunks are ordered too. Messages with one log
+//! time form a frame set. Memory: one chunk (4 MB in spherevo's bags) plus its
+//! decoded images; no memory map (the crate has no `unsafe`) and no full read.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use mcap::records::{op, ChunkIndex, Record};
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use prost::Message as _;
+
+use super::proto::{self, PoseInFrame, RawImage};
+use super::writer::rig_attachment_path;
+use super::{
+    crc32, image_topic, BagError, GROUND_TRUTH_TOPIC, MONO8, PROTOBUF, RIG_ATTACHMENT, WORLD_FRAME,
+};
+use crate::config::{ConfigError, RigConfig};
+use crate::track::image::GrayImage;
+
+/// MCAP magic, at both ends of the file.
+const MAGIC: &[u8] = mcap::MAGIC;
+/// Footer record (opcode, length, summary start, summary offset start, CRC) + end magic.
+const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
+/// Largest summary section accepted (a 1 GB bag has a few hundred kB).
+const MAX_SUMMARY: u64 = 256 << 20;
+/// Largest attachment `rig.toml` accepted.
+const MAX_RIG_ATTACHMENT: u64 = 16 << 20;
+/// Largest chunk (compressed or not) or record accepted: far above an
+/// 8192 x 8192 mono8 image (64 MiB), far below what would exhaust memory.
+const MAX_RECORD: u64 = 512 << 20;
+/// Tolerance on the norm of a ground-truth quaternion.
+const QUATERNION_NORM_TOL: f64 = 1e-3;
+
+/// One frame set read from a bag.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameSetRecord {
+    /// Mid-exposure time of the set, ns (the messages' log time).
+    pub timestamp_ns: u64,
+    /// `images[i]` is camera `i`'s image (`rig.toml`'s `i`-th camera).
+    pub images: Vec<GrayImage>,
+    /// `T_world_rig` at this time, in simulated bags.
+    pub ground_truth: Option<Isometry3<f64>>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Role {
+    Camera(usize),
+    GroundTruth,
+}
+
+#[derive(Clone, Debug)]
+struct CameraSpec {
+    name: String,
+    topic: String,
+    width: usize,
+    height: usize,
+}
+
+/// An opened bag: its rig and channels, checked; see the module doc.
+#[derive(Debug)]
+pub struct BagReader {
+    path: PathBuf,
+    rig: RigConfig,
+    cameras: Vec<CameraSpec>,
+    roles: HashMap<u16, Role>,
+    ground_truth_channel: Option<u16>,
+    /// Chunk indexes in reading order (first log time, then file position).
+    chunks: Vec<ChunkIndex>,
+    stats: Option<mcap::records::Statistics>,
+}
+
+impl BagReader {
+    /// Opens and checks a bag. Fails, naming the file, if it is not MCAP, is
+    /// truncated or corrupt, has no summary, lacks or has an invalid
+    /// `rig.toml`, or lacks a camera's image channel.
+    pub fn open(path: &Path) -> Result<Self, BagError> {
+        let ctx = Ctx { path };
+        let mut file = File::open(path).map_err(|e| ctx.io("cannot open the bag", e))?;
+        let file_len = file
+            .metadata()
+            .map_err(|e| ctx.io("cannot stat the bag", e))?
+            .len();
+        check_start_magic(&ctx, &mut file, file_len)?;
+        let footer = read_footer(&ctx, &mut file, file_len)?;
+        let summary = read_summary(&ctx, &mut file, file_len, &footer)?;
+        let chunks = check_chunk_indexes(&ctx, &summary, footer.summary_start)?;
+        let rig = read_rig(&ctx, &mut file, &summary, footer.summary_start)?;
+        let cameras: Vec<CameraSpec> = rig
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| CameraSpec {
+                name: c.name.clone(),
+                topic: image_topic(i),
+                width: c.width as usize,
+                height: c.height as usize,
+            })
+            .collect();
+        let (roles, ground_truth_channel) = check_channels(&ctx, &summary, &cameras)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            rig,
+            cameras,
+            roles,
+            ground_truth_channel,
+            chunks,
+            stats: summary.stats,
+        })
+    }
+
+    /// The bag file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The rig of the `rig.toml` attachment (validated like a rig file).
+    pub fn rig(&self) -> &RigConfig {
+        &self.rig
+    }
+
+    /// Number of cameras (= image channels).
+    pub fn camera_count(&self) -> usize {
+        self.cameras.len()
+    }
+
+    fn count_of(&self, channel_id: u16) -> u64 {
+        self.stats
+            .as_ref()
+            .and_then(|s| s.channel_message_counts.get(&channel_id).copied())
+            .unwrap_or(0)
+    }
+
+    /// Whether the bag has ground-truth poses (a `/rig/ground_truth` channel with messages).
+    pub fn has_ground_truth(&self) -> bool {
+        self.ground_truth_channel
+            .is_some_and(|id| self.count_of(id) > 0)
+    }
+
+    /// Number of frame sets according to the summary statistics: the largest
+    /// image count of any camera (0 without statistics). Sets missing a camera
+    /// still count.
+    pub fn frame_set_count(&self) -> u64 {
+        self.roles
+            .iter()
+            .filter(|(_, r)| matches!(r, Role::Camera(_)))
+            .map(|(&id, _)| self.count_of(id))
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// First and last log time of any message, ns (from the statistics).
+    pub fn time_range_ns(&self) -> Option<(u64, u64)> {
+        self.stats
+            .as_ref()
+            .filter(|s| s.message_count > 0)
+            .map(|s| (s.message_start_time, s.message_end_time))
+    }
+
+    /// Streams the frame sets in time order. Each item is a complete set, or
+    /// [`BagError::IncompleteFrameSet`] for a set missing a camera (iteration
+    /// goes on), or another error, after which the iterator ends.
+    pub fn frame_sets(&self) -> Result<FrameSets, BagError> {
+        let ctx = Ctx { path: &self.path };
+        let file = File::open(&self.path).map_err(|e| ctx.io("cannot open the bag", e))?;
+        Ok(FrameSets {
+            path: self.path.clone(),
+            file,
+            chunks: self.chunks.clone(),
+            next_chunk: 0,
+            queue: BTreeMap::new(),
+            cameras: self.cameras.clone(),
+            roles: self.roles.clone(),
+            message_counts: vec![0; self.cameras.len() + 1],
+            pending: None,
+            done: false,
+        })
+    }
+}
+
+/// Names the bag in errors.
+struct Ctx<'a> {
+    path: &'a Path,
+}
+
+impl Ctx<'_> {
+    fn io(&self, what: &str, source: std::io::Error) -> BagError {
+        BagError::Io {
+            path: self.path.to_path_buf(),
+            what: what.into(),
+            source,
+        }
+    }
+    fn truncated(&self, detail: impl Into<String>) -> BagError {
+        BagError::Truncated {
+            path: self.path.to_path_buf(),
+            detail: detail.into(),
+        }
+    }
+    fn corrupt(&self, detail: impl Into<String>) -> BagError {
+        BagError::Corrupt {
+            path: self.path.to_path_buf(),
+            detail: detail.into(),
+        }
+    }
+    fn unsupported(&self, detail: impl Into<String>) -> BagError {
+        BagError::Unsupported {
+            path: self.path.to_path_buf(),
+            detail: detail.into(),
+        }
+    }
+    fn bad_channel(&self, topic: &str, detail: impl Into<String>) -> BagError {
+        BagError::BadChannel {
+            path: self.path.to_path_buf(),
+            topic: topic.into(),
+            detail: detail.into(),
+        }
+    }
+    fn missing_rig(&self, detail: impl Into<String>) -> BagError {
+        BagError::MissingRig {
+            path: self.path.to_path_buf(),
+            detail: detail.into(),
+        }
+    }
+
+    /// Reads `len` bytes at `offset` (already checked to lie in the file).
+    fn read_at(
+        &self,
+        file: &mut File,
+        offset: u64,
+        len: u64,
+        what: &str,
+    ) -> Result<Vec<u8>, BagError> {
+        let len_usize = usize::try_from(len)
+            .map_err(|_| self.corrupt(format!("{what}: length {len} does not fit in memory")))?;
+        file.seek(SeekFrom::Start(offset))
+            .map_err(|e| self.io(&format!("cannot seek to {what}"), e))?;
+        let mut buf = vec![0u8; len_usize];
+        file.read_exact(&mut buf).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                self.truncated(format!(
+                    "{what} (bytes {offset}..{}) is past the end",
+                    offset + len
+                ))
+            } else {
+                self.io(&format!("cannot read {what}"), e)
+            }
+        })?;
+        Ok(buf)
+    }
+}
+
+fn check_start_magic(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<(), BagError> {
+    let n = file_len.min(MAGIC.len() as u64);
+    let head = ctx.read_at(file, 0, n, "the start magic")?;
+    if head.as_slice() != &MAGIC[..head.len()] {
+        return Err(BagError::NotMcap {
+            path: ctx.path.to_path_buf(),
+            detail: "it does not start with the MCAP magic bytes".into(),
+        });
+    }
+    if file_len < MAGIC.len() as u64 + FOOTER_AND_MAGIC {
+        return Err(ctx.truncated(format!(
+            "{file_len} bytes, shorter than the smallest MCAP file"
+        )));
+    }
+    Ok(())
+}
+
+struct Footer {
+    summary_start: u64,
+    /// Offset of the footer record (= end of the summary section).
+    footer_start: u64,
+    summary_crc: u32,
+}
+
+fn u64_at(b: &[u8], at: usize) -> u64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[at..at + 8]);
+    u64::from_le_bytes(a)
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    let mut a = [0u8; 4];
+    a.copy_from_slice(&b[at..at + 4]);
+    u32::from_le_bytes(a)
+}
+
+fn read_footer(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<Footer, BagError> {
+    let footer_start = file_len - FOOTER_AND_MAGIC;
+    let b = ctx.read_at(file, footer_start, FOOTER_AND_MAGIC, "the footer")?;
+    if &b[29..37] != MAGIC {
+        return Err(ctx.truncated(
+            "no MCAP footer and end magic: the recording was cut off or never finished",
+        ));
+    }
+    if b[0] != op::FOOTER || u64_at(&b, 1) != 20 {
+        return Err(ctx.corrupt("the record before the end magic is not a footer"));
+    }
+    let summary_start = u64_at(&b, 9);
+    if summary_start == 0 {
+        return Err(
+            ctx.unsupported("no summary section (no indexes); re-index it with `mcap recover`")
+        );
+    }
+    if summary_start < MAGIC.len() as u64 || summary_start > footer_start {
+        return Err(ctx.corrupt(format!(
+            "the footer puts the summary at byte {summary_start}, outside the file"
+        )));
+    }
+    Ok(Footer {
+        summary_start,
+        footer_start,
+        summary_crc: u32_at(&b, 25),
+    })
+}
+
+/// Reads, CRC-checks and parses the summary section into an `mcap::Summary`.
+fn read_summary(
+    ctx: &Ctx,
+    file: &mut File,
+    file_len: u64,
+    footer: &Footer,
+) -> Result<mcap::Summary, BagError> {
+    let summary_len = footer.footer_start - footer.summary_start;
+    if summary_len > MAX_SUMMARY {
+        return Err(ctx.unsupported(format!("summary section of {summary_len} bytes")));
+    }
+    // The CRC covers the summary records and the footer up to its CRC field.
+    let crc_end = file_len - 8 - 4;
+    let bytes = ctx.read_at(
+        file,
+        footer.summary_start,
+        crc_end - footer.summary_start,
+        "the summary section",
+    )?;
+    if footer.summary_crc != 0 {
+        let calculated = crc32(&bytes);
+        if calculated != footer.summary_crc {
+            return Err(ctx.corrupt(format!(
+                "summary section CRC mismatch (stored {:08X}, computed {calculated:08X})",
+                footer.summary_crc
+            )));
+        }
+    }
+    let records = &bytes[..summary_len as usize];
+    let mut summary = mcap::Summary::default();
+    let mut channels = Vec::new();
+    let mut pos = 0usize;
+    while pos < records.len() {
+        let at = footer.summary_start + pos as u64;
+        if records.len() - pos < 9 {
+            return Err(ctx.corrupt(format!("summary record at byte {at} is cut short")));
+        }
+        let opcode = records[pos];
+        let len = u64_at(records, pos + 1);
+        let body_start = pos + 9;
+        let body_end = usize::try_from(len)
+            .ok()
+            .and_then(|l| body_start.checked_add(l))
+            .filter(|&end| end <= records.len())
+            .ok_or_else(|| {
+                ctx.corrupt(format!(
+                    "summary record at byte {at} (opcode {opcode:#04x}) overruns the summary"
+                ))
+            })?;
+        let body = &records[body_start..body_end];
+        pos = body_end;
+        // Only the record types a summary may hold are parsed (the `mcap`
+        // crate's attachment parser trusts its input); private ones are skipped.
+        let allowed = [
+            op::SCHEMA,
+            op::CHANNEL,
+            op::CHUNK_INDEX,
+            op::ATTACHMENT_INDEX,
+            op::METADATA_INDEX,
+            op::STATISTICS,
+            op::SUMMARY_OFFSET,
+        ];
+        if opcode >= 0x80 {
+            continue;
+        }
+        if !allowed.contains(&opcode) {
+            return Err(ctx.corrupt(format!(
+                "record with opcode {opcode:#04x} at byte {at} has no place in a summary"
+            )));
+        }
+        let record = mcap::parse_record(opcode, body).map_err(|e| {
+            ctx.corrupt(format!(
+                "summary record at byte {at} (opcode {opcode:#04x}): {e}"
+            ))
+        })?;
+        match record {
+            Record::Schema { header, data } => {
+                let schema = mcap::Schema {
+                    id: header.id,
+                    name: header.name,
+                    encoding: header.encoding,
+                    data: std::borrow::Cow::Owned(data.into_owned()),
+                };
+                summary.schemas.insert(schema.id, Arc::new(schema));
+            }
+            Record::Channel(c) => channels.push(c),
+            Record::ChunkIndex(c) => summary.chunk_indexes.push(c),
+            Record::AttachmentIndex(a) => summary.attachment_indexes.push(a),
+            Record::MetadataIndex(m) => summary.metadata_indexes.push(m),
+            Record::Statistics(s) => summary.stats = Some(s),
+            _ => {}
+        }
+    }
+    for c in channels {
+        let schema = match c.schema_id {
+            0 => None,
+            id => Some(summary.schemas.get(&id).cloned().ok_or_else(|| {
+                ctx.corrupt(format!(
+                    "channel `{}` refers to unknown schema {id}",
+                    c.topic
+                ))
+            })?),
+        };
+        let channel = mcap::Channel {
+            id: c.id,
+            topic: c.topic,
+            schema,
+            message_encoding: c.message_encoding,
+            metadata: c.metadata,
+        };
+        if summary.channels.insert(c.id, Arc::new(channel)).is_some() {
+            return Err(ctx.corrupt(format!("channel id {} is declared twice", c.id)));
+        }
+    }
+    Ok(summary)
+}
+
+/// Checks every chunk index against the data section and returns them in
+/// reading order.
+fn check_chunk_indexes(
+    ctx: &Ctx,
+    summary: &mcap::Summary,
+    data_end: u64,
+) -> Result<Vec<ChunkIndex>, BagError> {
+    let mut chunks = summary.chunk_indexes.clone();
+    for c in &chunks {
+        let at = c.chunk_start_offset;
+        let fits = c
+            .chunk_start_offset
+            .checked_add(c.chunk_length)
+            .is_some_and(|end| at >= MAGIC.len() as u64 && end <= data_end);
+        if !fits {
+            return Err(ctx.corrupt(format!(
+                "chunk index points outside the data section (bytes {at}+{})",
+                c.chunk_length
+            )));
+        }
+        if c.chunk_length > MAX_RECORD || c.uncompressed_size > MAX_RECORD {
+            return Err(ctx.unsupported(format!(
+                "chunk at byte {at} is larger than {MAX_RECORD} bytes"
+            )));
+        }
+        if !matches!(c.compression.as_str(), "" | "zstd" | "lz4") {
+            return Err(ctx.unsupported(format!(
+                "chunk at byte {at} uses compression `{}`",
+                c.compression
+            )));
+        }
+        if c.message_start_time > c.message_end_time {
+            return Err(ctx.corrupt(format!("chunk at byte {at} ends before it starts")));
+        }
+    }
+    let message_count = summary.stats.as_ref().map_or(0, |s| s.message_count);
+    if chunks.is_empty() && message_count > 0 {
+        return Err(ctx.unsupported(
+            "messages outside chunks (no chunk index); re-chunk it with `mcap recover`",
+        ));
+    }
+    chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
+    Ok(chunks)
+}
+
+/// Small bounds-checked reader over a record body.
+struct Fields<'a> {
+    b: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Fields<'a> {
+    fn bytes(&mut self, n: usize) -> Option<&'a [u8]> {
+        let end = self.pos.checked_add(n).filter(|&e| e <= self.b.len())?;
+        let s = &self.b[self.pos..end];
+        self.pos = end;
+        Some(s)
+    }
+    fn u32(&mut self) -> Option<u32> {
+        self.bytes(4).map(|s| u32_at(s, 0))
+    }
+    fn u64(&mut self) -> Option<u64> {
+        self.bytes(8).map(|s| u64_at(s, 0))
+    }
+    fn string(&mut self) -> Option<&'a [u8]> {
+        let n = self.u32()? as usize;
+        self.bytes(n)
+    }
+}
+
+/// The fields of an attachment record body that the reader checks.
+struct AttachmentFields<'a> {
+    name: &'a [u8],
+    data: &'a [u8],
+    /// End of the CRC's coverage (everything before the CRC field).
+    crc_end: usize,
+    crc: u32,
+    /// Whether the fields fill the body exactly.
+    exact: bool,
+}
+
+/// Splits an attachment body: log_time u64, create_time u64, name,
+/// media_type, data_len u64, data, crc u32 (of everything before it).
+fn parse_attachment(body: &[u8]) -> Option<AttachmentFields<'_>> {
+    let mut fields = Fields { b: body, pos: 0 };
+    fields.u64()?;
+    fields.u64()?;
+    let name = fields.string()?;
+    fields.string()?;
+    let data_len = usize::try_from(fields.u64()?).ok()?;
+    let data = fields.bytes(data_len)?;
+    let crc_end = fields.pos;
+    let crc = fields.u32()?;
+    Some(AttachmentFields {
+        name,
+        data,
+        crc_end,
+        crc,
+        exact: fields.pos == body.len(),
+    })
+}
+
+/// Finds, reads, CRC-checks and parses the `rig.toml` attachment.
+fn read_rig(
+    ctx: &Ctx,
+    file: &mut File,
+    summary: &mcap::Summary,
+    data_end: u64,
+) -> Result<RigConfig, BagError> {
+    let found: Vec<_> = summary
+        .attachment_indexes
+        .iter()
+        .filter(|a| a.name == RIG_ATTACHMENT)
+        .collect();
+    let index = match found.as_slice() {
+        [one] => *one,
+        [] => {
+            let names: Vec<&str> = summary
+                .attachment_indexes
+                .iter()
+                .map(|a| a.name.as_str())
+                .collect();
+            return Err(ctx.missing_rig(format!(
+                "the bag has no such attachment (attachments: {names:?}), so it does not describe its rig"
+            )));
+        }
+        many => {
+            return Err(ctx.missing_rig(format!("{} attachments have that name", many.len())));
+        }
+    };
+    let at = index.offset;
+    let fits = at
+        .checked_add(index.length)
+        .is_some_and(|end| at >= MAGIC.len() as u64 && end <= data_end);
+    if !fits || index.length < 9 {
+        return Err(ctx.corrupt(format!(
+            "the rig.toml attachment index points outside the data section (bytes {at}+{})",
+            index.length
+        )));
+    }
+    if index.length > MAX_RIG_ATTACHMENT {
+        return Err(ctx.missing_rig(format!(
+            "{} bytes, larger than a rig file can be",
+            index.length
+        )));
+    }
+    let rec = ctx.read_at(file, at, index.length, "the rig.toml attachment")?;
+    let bad = |what: &str| ctx.corrupt(format!("rig.toml attachment at byte {at}: {what}"));
+    if rec[0] != op::ATTACHMENT || u64_at(&rec, 1) != index.length - 9 {
+        return Err(bad("not an attachment record of the indexed length"));
+    }
+    let body = &rec[9..];
+    let AttachmentFields {
+        name,
+        data,
+        crc_end,
+        crc,
+        exact,
+    } = parse_attachment(body).ok_or_else(|| bad("record is cut short"))?;
+    if !exact {
+        return Err(bad("record is longer than its fields"));
+    }
+    if name != RIG_ATTACHMENT.as_bytes() {
+        return Err(bad("the indexed record has another name"));
+    }
+    if crc != 0 {
+        let calculated = crc32(&body[..crc_end]);
+        if calculated != crc {
+            return Err(bad(&format!(
+                "CRC mismatch (stored {crc:08X}, computed {calculated:08X})"
+            )));
+        }
+    }
+    let rig_path = rig_attachment_path(ctx.path);
+    let text = std::str::from_utf8(data).map_err(|e| BagError::InvalidRig {
+        path: ctx.path.to_path_buf(),
+        source: ConfigError {
+            file: rig_path.clone(),
+            key: String::new(),
+            message: format!("not UTF-8 text: {e}"),
+        },
+    })?;
+    RigConfig::from_toml_str(text, &rig_path).map_err(|source| BagError::InvalidRig {
+        path: ctx.path.to_path_buf(),
+        source,
+    })
+}
+
+/// Parses `/cam{i}/image` into `i`.
+fn camera_of_topic(topic: &str) -> Option<usize> {
+    let i = topic.strip_prefix("/cam")?.strip_suffix("/image")?;
+    if i.is_empty() || !i.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    i.parse().ok()
+}
+
+fn check_schema_of(ctx: &Ctx, channel: &mcap::Channel, schema_name: &str) -> Result<(), BagError> {
+    let topic = &channel.topic;
+    if channel.message_encoding != PROTOBUF {
+        return Err(ctx.bad_channel(
+            topic,
+            format!(
+                "message encoding `{}`, expected `{PROTOBUF}`",
+                channel.message_encoding
+            ),
+        ));
+    }
+    let schema = channel
+        .schema
+        .as_ref()
+        .ok_or_else(|| ctx.bad_channel(topic, format!("no schema, expected `{schema_name}`")))?;
+    if schema.name != schema_name || schema.encoding != PROTOBUF {
+        return Err(ctx.bad_channel(
+            topic,
+            format!(
+                "schema `{}` ({}), expected `{schema_name}` ({PROTOBUF})",
+                schema.name, schema.encoding
+            ),
+        ));
+    }
+    proto::check_schema(schema_name, &schema.data).map_err(|e| ctx.bad_channel(topic, e))
+}
+
+/// Maps the channels to cameras and ground truth, checking each one.
+fn check_channels(
+    ctx: &Ctx,
+    summary: &mcap::Summary,
+    cameras: &[CameraSpec],
+) -> Result<(HashMap<u16, Role>, Option<u16>), BagError> {
+    let mut by_topic: HashMap<&str, &mcap::Channel> = HashMap::new();
+    for channel in summary.channels.values() {
+        if by_topic.insert(&channel.topic, channel).is_some() {
+            return Err(ctx.bad_channel(&channel.topic, "declared on more than one channel"));
+        }
+    }
+    let mut roles = HashMap::new();
+    for (i, cam) in cameras.iter().enumerate() {
+        let channel = by_topic
+            .get(cam.topic.as_str())
+            .ok_or_else(|| BagError::MissingChannel {
+                path: ctx.path.to_path_buf(),
+                topic: cam.topic.clone(),
+                detail: format!(
+                    "rig.toml describes {} cameras; camera {i} is `{}`",
+                    cameras.len(),
+                    cam.name
+                ),
+            })?;
+        check_schema_of(ctx, channel, proto::RAW_IMAGE_SCHEMA)?;
+        roles.insert(channel.id, Role::Camera(i));
+    }
+    for topic in by_topic.keys() {
+        if let Some(i) = camera_of_topic(topic) {
+            if i >= cameras.len() {
+                return Err(ctx.bad_channel(
+                    topic,
+                    format!(
+                        "images of camera {i}, but rig.toml describes only {} cameras",
+                        cameras.len()
+                    ),
+                ));
+            }
+        }
+    }
+    let ground_truth = match by_topic.get(GROUND_TRUTH_TOPIC) {
+        Some(channel) => {
+            check_schema_of(ctx, channel, proto::POSE_IN_FRAME_SCHEMA)?;
+            roles.insert(channel.id, Role::GroundTruth);
+            Some(channel.id)
+        }
+        None => None,
+    };
+    Ok((roles, ground_truth))
+}
+
+/// A decoded message, or why it could not be.
+enum Decoded {
+    Image(GrayImage),
+    Pose(Isometry3<f64>),
+}
+
+struct Queued {
+    role: Role,
+    decoded: Result<Decoded, String>,
+}
+
+struct Pending {
+    timestamp_ns: u64,
+    images: Vec<Option<GrayImage>>,
+    ground_truth: Option<Isometry3<f64>>,
+}
+
+/// Iterator over a bag's frame sets, from [`BagReader::frame_sets`].
+pub struct FrameSets {
+    path: PathBuf,
+    file: File,
+    chunks: Vec<ChunkIndex>,
+    next_chunk: usize,
+    /// Decoded messages not yet released, by (log time, chunk, position).
+    queue: BTreeMap<(u64, usize, usize), Queued>,
+    cameras: Vec<CameraSpec>,
+    roles: HashMap<u16, Role>,
+    /// Messages released per camera, then ground truth (message indexes in errors).
+    message_counts: Vec<u64>,
+    pending: Option<Pending>,
+    done: bool,
+}
+
+impl FrameSets {
+    fn ctx(&self) -> Ctx<'_> {
+        Ctx { path: &self.path }
+    }
+
+    /// Reads chunk `k` and queues its decoded messages.
+    fn load_chunk(&mut self, k: usize) -> Result<(), BagError> {
+        let Some(index) = self.chunks.get(k) else {
+            return Ok(());
+        };
+        let at = index.chunk_start_offset;
+        let mut remaining = index.chunk_length;
+        let ctx = Ctx { path: &self.path };
+        self.file
+            .seek(SeekFrom::Start(at))
+            .map_err(|e| ctx.io("cannot seek to a chunk", e))?;
+        let options = LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(MAX_RECORD as usize);
+        let mut reader = LinearReader::new_with_options(options);
+        let mut position = 0usize;
+        while let Some(event) = reader.next_event() {
+            let event = event.map_err(|e| ctx.corrupt(format!("chunk at byte {at}: {e}")))?;
+            match event {
+                LinearReadEvent::ReadRequest(need) => {
+                    let want = need.min(usize::try_from(remaining).unwrap_or(usize::MAX));
+                    let buf = reader.insert(want);
+                    let n = self
+                        .file
+                        .read(buf)
+                        .map_err(|e| ctx.io("cannot read a chunk", e))?;
+                    if n == 0 && want > 0 {
+                        return Err(
+                            ctx.truncated(format!("the file ends inside the chunk at byte {at}"))
+                        );
+                    }
+                    remaining -= n as u64;
+                    reader.notify_read(n);
+                }
+                LinearReadEvent::Record { opcode, data } => {
+                    if opcode != op::MESSAGE {
+                        continue;
+                    }
+                    let record = mcap::parse_record(opcode, data).map_err(|e| {
+                        ctx.corrupt(format!("message record in the chunk at byte {at}: {e}"))
+                    })?;
+                    let Record::Message { header, data } = record else {
+                        continue;
+                    };
+                    let Some(&role) = self.roles.get(&header.channel_id) else {
+                        continue; // a channel spherevo does not use
+                    };
+                    let decoded = decode(&self.cameras, role, header.log_time, &data);
+                    self.queue
+                        .insert((header.log_time, k, position), Queued { role, decoded });
+                    position += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The next message in log-time order, loading chunks as needed.
+    fn next_message(&mut self) -> Result<Option<(u64, Queued)>, BagError> {
+        loop {
+            let release = match (
+                self.queue.first_key_value(),
+                self.chunks.get(self.next_chunk),
+            ) {
+                (Some((&(t, _, _), _)), Some(next)) => t < next.message_start_time,
+                (Some(_), None) => true,
+                (None, Some(_)) => false,
+                (None, None) => return Ok(None),
+            };
+            if release {
+                return Ok(self.queue.pop_first().map(|((t, _, _), q)| (t, q)));
+            }
+            let k = self.next_chunk;
+            self.next_chunk += 1;
+            self.load_chunk(k)?;
+        }
+    }
+
+    fn finish_set(&self, set: Pending) -> Result<FrameSetRecord, BagError> {
+        let missing: Vec<String> = set
+            .images
+            .iter()
+            .zip(self.cameras.iter())
+            .filter(|(img, _)| img.is_none())
+            .map(|(_, cam)| cam.name.clone())
+            .collect();
+        if !missing.is_empty() {
+            return Err(BagError::IncompleteFrameSet {
+                path: self.path.clone(),
+                timestamp_ns: set.timestamp_ns,
+                missing,
+            });
+        }
+        Ok(FrameSetRecord {
+            timestamp_ns: set.timestamp_ns,
+            images: set.images.into_iter().flatten().collect(),
+            ground_truth: set.ground_truth,
+        })
+    }
+
+    /// Advances by one message; returns a finished set when one is complete.
+    fn step(&mut self) -> Result<Option<Result<FrameSetRecord, BagError>>, BagError> {
+        let Some((log_time, queued)) = self.next_message()? else {
+            self.done = true;
+            return Ok(self.pending.take().map(|set| self.finish_set(set)));
+        };
+        let (slot, topic) = match queued.role {
+            Role::Camera(i) => (i, self.cameras[i].topic.clone()),
+            Role::GroundTruth => (self.cameras.len(), GROUND_TRUTH_TOPIC.to_string()),
+        };
+        let index = self.message_counts[slot];
+        self.message_counts[slot] += 1;
+        let bad = |detail: String| BagError::BadMessage {
+            path: self.path.clone(),
+            topic: topic.clone(),
+            index,
+            log_time_ns: log_time,
+            detail,
+        };
+        let decoded = queued.decoded.map_err(&bad)?;
+        let mut finished = None;
+        match &self.pending {
+            Some(p) if p.timestamp_ns == log_time => {}
+            Some(p) if log_time < p.timestamp_ns => {
+                return Err(self.ctx().corrupt(format!(
+                    "{topic} message #{index} at {log_time} ns comes after {} ns: chunk index times are wrong",
+                    p.timestamp_ns
+                )));
+            }
+            _ => {
+                let fresh = Pending {
+                    timestamp_ns: log_time,
+                    images: vec![None; self.cameras.len()],
+                    ground_truth: None,
+                };
+                finished = self.pending.replace(fresh);
+            }
+        }
+        let duplicate = || bad("a second message at this log time".into());
+        if let Some(p) = self.pending.as_mut() {
+            match (queued.role, decoded) {
+                (Role::Camera(i), Decoded::Image(img)) => {
+                    if p.images[i].is_some() {
+                        return Err(duplicate());
+                    }
+                    p.images[i] = Some(img);
+                }
+                (Role::GroundTruth, Decoded::Pose(pose)) => {
+                    if p.ground_truth.is_some() {
+                        return Err(duplicate());
+                    }
+                    p.ground_truth = Some(pose);
+                }
+                _ => return Err(bad("decoded as the wrong message type".into())),
+            }
+        }
+        Ok(finished.map(|set| self.finish_set(set)))
+    }
+}
+
+impl Iterator for FrameSets {
+    type Item = Result<FrameSetRecord, BagError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        while !self.done {
+            match self.step() {
+                Ok(Some(item)) => return Some(item),
+                Ok(None) => {}
+                Err(e) => {
+                    self.done = true;
+                    self.pending = None;
+                    self.queue.clear();
+                    return Some(Err(e));
+                }
+            }
+        }
+        None
+    }
+}
+
+/// Checks a message's own timestamp against its log time.
+fn check_stamp(stamp: Option<&proto::Timestamp>, log_time: u64) -> Result<(), String> {
+    match stamp.and_then(proto::timestamp_to_ns) {
+        Some(t) if t == log_time => Ok(()),
+        Some(t) => Err(format!("its timestamp {t} ns differs from its log time")),
+        None => Err(format!("missing or invalid timestamp ({stamp:?})")),
+    }
+}
+
+fn decode(
+    cameras: &[CameraSpec],
+    role: Role,
+    log_time: u64,
+    data: &[u8],
+) -> Result<Decoded, String> {
+    match role {
+        Role::Camera(i) => decode_image(&cameras[i], log_time, data).map(Decoded::Image),
+        Role::GroundTruth => decode_pose(log_time, data).map(Decoded::Pose),
+    }
+}
+
+fn decode_image(cam: &CameraSpec, log_time: u64, data: &[u8]) -> Result<GrayImage, String> {
+    let msg = RawImage::decode(data).map_err(|e| format!("not a foxglove.RawImage: {e}"))?;
+    if msg.encoding != MONO8 {
+        return Err(format!("encoding `{}`, expected `{MONO8}`", msg.encoding));
+    }
+    check_stamp(msg.timestamp.as_ref(), log_time)?;
+    if msg.frame_id != cam.name {
+        return Err(format!(
+            "frame_id `{}`, expected the camera's name `{}`",
+            msg.frame_id, cam.name
+        ));
+    }
+    let (w, h, step) = (msg.width as usize, msg.height as usize, msg.step as usize);
+    if (w, h) != (cam.width, cam.height) {
+        return Err(format!(
+            "image is {w}x{h}, rig.toml says {}x{}",
+            cam.width, cam.height
+        ));
+    }
+    if step < w {
+        return Err(format!("step {step} is smaller than the width {w}"));
+    }
+    let expected = step.checked_mul(h);
+    if expected != Some(msg.data.len()) {
+        return Err(format!(
+            "data has {} bytes, expected step * height = {step} * {h}",
+            msg.data.len()
+        ));
+    }
+    GrayImage::from_vec(w, h, step, msg.data).map_err(|e| format!("{e}"))
+}
+
+fn decode_pose(log_time: u64, data: &[u8]) -> Result<Isometry3<f64>, String> {
+    let msg = PoseInFrame::decode(data).map_err(|e| format!("not a foxglove.PoseInFrame: {e}"))?;
+    check_stamp(msg.timestamp.as_ref(), log_time)?;
+    if msg.frame_id != WORLD_FRAME {
+        return Err(format!(
+            "frame_id `{}`, expected `{WORLD_FRAME}`",
+            msg.frame_id
+        ));
+    }
+    let pose = msg.pose.ok_or("no pose")?;
+    let p = pose.position.unwrap_or_default();
+    let q = pose.orientation.ok_or("no orientation")?;
+    let position = Vector3::new(p.x, p.y, p.z);
+    let quaternion = Quaternion::new(q.w, q.x, q.y, q.z);
+    let finite = position
+        .iter()
+        .chain(quaternion.coords.iter())
+        .all(|v| v.is_finite());
+    if !finite || (quaternion.norm() - 1.0).abs() > QUATERNION_NORM_TOL {
+        return Err(format!(
+            "not a rigid motion (position {:?}, quaternion xyzw {:?})",
+            position.as_slice(),
+            quaternion.coords.as_slice()
+        ));
+    }
+    Ok(Isometry3::from_parts(
+        Translation3::from(position),
+        UnitQuaternion::from_quaternion(quaternion),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bag::BagWriter;
+    use crate::config::CameraConfig;
+    use crate::track::image::ImageView;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+    /// A unique file in the temp dir, removed on drop.
+    struct TempBag(PathBuf);
+
+    impl TempBag {
+        fn new(tag: &str) -> Self {
+            let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+            let name = format!("spherevo-bag-{}-{n}-{tag}.mcap", std::process::id());
+            Self(std::env::temp_dir().join(name))
+        }
+        fn path(&self) -> &Path {
+            &self.0
+        }
+    }
+
+    impl Drop for TempBag {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+
+    /// The built-in rig with small images, a different width per camera (so a
+    /// camera mix-up shows).
+    fn small_rig() -> RigConfig {
+        let mut rig = RigConfig::builtin_uav();
+        for (i, c) in rig.cameras.iter_mut().enumerate() {
+            c.width = 32 + 8 * i as u32;
+            c.height = 24;
+            c.fx = 30.0;
+            c.fy = 30.0;
+            c.cx = c.width as f64 / 2.0;
+            c.cy = 12.0;
+        }
+        rig
+    }
+
+    fn test_image(cam: &CameraConfig, cam_i: usize, set: usize) -> GrayImage {
+        GrayImage::from_fn(cam.width as usize, cam.height as usize, |x, y| {
+            (x * 7 + y * 13 + cam_i * 50 + set * 3) as u8
+        })
+    }
+
+    fn test_pose(set: usize) -> Isometry3<f64> {
+        let s = set as f64;
+        Isometry3::new(
+            Vector3::new(0.1 * s, -0.2 * s, 0.05 * s),
+            Vector3::new(0.01 * s, 0.02, -0.03 * s),
+        )
+    }
+
+    const T0: u64 = 1_700_000_000_123_456_789;
+    const DT: u64 = 33_333_333;
+
+    fn write_bag(path: &Path, rig: &RigConfig, sets: usize, ground_truth: bool) {
+        let mut w = BagWriter::create(path, rig).unwrap();
+        for s in 0..sets {
+            let imgs: Vec<GrayImage> = rig
+                .cameras
+                .iter()
+                .enumerate()
+                .map(|(i, c)| test_image(c, i, s))
+                .collect();
+            let views: Vec<ImageView> = imgs.iter().map(|i| i.view()).collect();
+            let gt = ground_truth.then(|| test_pose(s));
+            w.write_frame_set(T0 + s as u64 * DT, &views, gt.as_ref())
+                .unwrap();
+        }
+        assert_eq!(w.finish().unwrap(), sets as u64);
+    }
+
+    fn read_all(path: &Path) -> Vec<Result<FrameSetRecord, BagError>> {
+        let reader = BagReader::open(path).unwrap_or_else(|e| panic!("{e}"));
+        // take(): a hang would show as a failed count, not a stuck test.
+        reader.frame_sets().unwrap().take(1000).collect()
+    }
+
+    fn open_err(path: &Path) -> BagError {
+        match BagReader::open(path) {
+            Ok(_) => panic!("{} opened", path.display()),
+            Err(e) => {
+                assert!(e.to_string().contains(&*path.to_string_lossy()), "{e}");
+                e
+            }
+        }
+    }
+
+    #[test]
+    fn round_trip_with_ground_truth() {
+        let bag = TempBag::new("roundtrip");
+        let rig = small_rig();
+        write_bag(bag.path(), &rig, 5, true);
+        let reader = BagReader::open(bag.path()).unwrap();
+        assert_eq!(reader.rig(), &rig);
+        assert_eq!(reader.camera_count(), 3);
+        assert_eq!(reader.frame_set_count(), 5);
+        assert!(reader.has_ground_truth());
+        assert_eq!(reader.time_range_ns(), Some((T0, T0 + 4 * DT)));
+        let sets: Vec<FrameSetRecord> = reader.frame_sets().unwrap().map(Result::unwrap).collect();
+        assert_eq!(sets.len(), 5);
+        for (s, set) in sets.iter().enumerate() {
+            assert_eq!(set.timestamp_ns, T0 + s as u64 * DT);
+            assert_eq!(set.images.len(), 3);
+            for (i, img) in set.images.iter().enumerate() {
+                assert_eq!(
+                    img,
+                    &test_image(&rig.cameras[i], i, s),
+                    "set {s} camera {i}"
+                );
+            }
+            let gt = set.ground_truth.unwrap();
+            let want = test_pose(s);
+            assert!((gt.translation.vector - want.translation.vector).norm() < 1e-12);
+            assert!(gt.rotation.angle_to(&want.rotation) < 1e-12);
+        }
+        // A second pass reads the same.
+        let again: Vec<FrameSetRecord> = reader.frame_sets().unwrap().map(Result::unwrap).collect();
+        assert_eq!(again, sets);
+    }
+
+    #[test]
+    fn recorded_bag_without_ground_truth_and_strided_input() {
+        let bag = TempBag::new("recorded");
+        let rig = small_rig();
+        let mut w = BagWriter::create(bag.path(), &rig).unwrap();
+        // Camera buffers with padded rows (stride > width), as V4L2 gives.
+        let padded: Vec<GrayImage> = rig
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                let (wd, h) = (c.width as usize, c.height as usize);
+                let stride = wd + 5;
+                let base = test_image(c, i, 0);
+                let mut data = vec![0xEEu8; stride * h];
+                for y in 0..h {
+                    data[y * stride..y * stride + wd].copy_from_slice(base.row(y));
+                }
+                GrayImage::from_vec(wd, h, stride, data).unwrap()
+            })
+            .collect();
+        let views: Vec<ImageView> = padded.iter().map(|i| i.view()).collect();
+        w.write_frame_set(T0, &views, None).unwrap();
+        assert_eq!(w.frame_sets_written(), 1);
+        w.finish().unwrap();
+        let reader = BagReader::open(bag.path()).unwrap();
+        assert!(!reader.has_ground_truth());
+        let sets: Vec<_> = reader.frame_sets().unwrap().map(Result::unwrap).collect();
+        assert_eq!(sets.len(), 1);
+        assert_eq!(sets[0].ground_truth, None);
+        for (i, img) in sets[0].images.iter().enumerate() {
+            assert_eq!(img.stride(), img.width(), "rows are packed");
+            assert_eq!(img, &test_image(&rig.cameras[i], i, 0));
+        }
+    }
+
+    #[test]
+    fn empty_bag_opens_and_yields_nothing() {
+        let bag = TempBag::new("empty");
+        write_bag(bag.path(), &small_rig(), 0, false);
+        let reader = BagReader::open(bag.path()).unwrap();
+        assert_eq!(reader.frame_set_count(), 0);
+        assert_eq!(reader.time_range_ns(), None);
+        assert_eq!(reader.frame_sets().unwrap().count(), 0);
+    }
+
+    #[test]
+    fn writer_rejects_bad_sets_and_the_bag_stays_valid() {
+        let bag = TempBag::new("writer-rejects");
+        let rig = small_rig();
+        let mut w = BagWriter::create(bag.path(), &rig).unwrap();
+        let imgs: Vec<GrayImage> = rig
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| test_image(c, i, 0))
+            .collect();
+        let views: Vec<ImageView> = imgs.iter().map(|i| i.view()).collect();
+        w.write_frame_set(T0, &views, None).unwrap();
+        let is_invalid = |r: Result<(), BagError>| matches!(r, Err(BagError::InvalidInput { .. }));
+        // Too few images.
+        assert!(is_invalid(w.write_frame_set(T0 + DT, &views[..2], None)));
+        // Same or earlier timestamp.
+        assert!(is_invalid(w.write_frame_set(T0, &views, None)));
+        assert!(is_invalid(w.write_frame_set(T0 - 1, &views, None)));
+        // Wrong size (camera 0's image given for camera 1).
+        let swapped = [views[0], views[0], views[2]];
+        let e = w.write_frame_set(T0 + DT, &swapped, None).unwrap_err();
+        assert!(e.to_string().contains(&rig.cameras[1].name), "{e}");
+        // Non-finite pose.
+        let mut nan = test_pose(1);
+        nan.translation.vector.x = f64::NAN;
+        assert!(is_invalid(w.write_frame_set(T0 + DT, &views, Some(&nan))));
+        w.write_frame_set(T0 + DT, &views, Some(&test_pose(1)))
+            .unwrap();
+        assert_eq!(w.finish().unwrap(), 2);
+        let sets = read_all(bag.path());
+        assert_eq!(sets.len(), 2);
+        assert!(sets.iter().all(Result::is_ok));
+        // An invalid rig is refused before the file is created.
+        let mut bad_rig = small_rig();
+        bad_rig.cameras[1].name = bad_rig.cameras[0].name.clone();
+        let other = TempBag::new("writer-bad-rig");
+        assert!(matches!(
+            BagWriter::create(other.path(), &bad_rig),
+            Err(BagError::InvalidRig { .. })
+        ));
+        assert!(!other.path().exists());
+    }
+
+    #[test]
+    fn truncated_bags_are_reported() {
+        let bag = TempBag::new("full");
+        write_bag(bag.path(), &small_rig(), 3, true);
+        let bytes = std::fs::read(bag.path()).unwrap();
+        let len = bytes.len();
+        let cut = TempBag::new("truncated");
+        for keep in [
+            0,
+            3,
+            8,
+            20,
+            100,
+            len / 3,
+            len / 2,
+            len - 40,
+            len - 37,
+            len - 8,
+            len - 1,
+        ] {
+            std::fs::write(cut.path(), &bytes[..keep]).unwrap();
+            let e = open_err(cut.path());
+            assert!(matches!(e, BagError::Truncated { .. }), "keep {keep}: {e}");
+        }
+    }
+
+    /// xorshift64: deterministic garbage.
+    fn garbage(n: usize, mut seed: u64) -> Vec<u8> {
+        (0..n)
+            .map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 7;
+                seed ^= seed << 17;
+                seed as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn garbage_files_are_reported() {
+        let f = TempBag::new("garbage");
+        std::fs::write(f.path(), garbage(10_000, 1)).unwrap();
+        assert!(matches!(open_err(f.path()), BagError::NotMcap { .. }));
+        std::fs::write(f.path(), "[[cameras]]\nname = \"front\"\n").unwrap();
+        assert!(matches!(open_err(f.path()), BagError::NotMcap { .. }));
+        // Magic, garbage, then a footer whose summary offset is garbage.
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend(garbage(5_000, 2));
+        bytes.push(op::FOOTER);
+        bytes.extend(20u64.to_le_bytes());
+        bytes.extend(u64::MAX.to_le_bytes());
+        bytes.extend(0u64.to_le_bytes());
+        bytes.extend(0u32.to_le_bytes());
+        bytes.extend(MAGIC);
+        std::fs::write(f.path(), &bytes).unwrap();
+        assert!(matches!(open_err(f.path()), BagError::Corrupt { .. }));
+        // Same, pointing at the garbage (no CRC): records that do not fit.
+        let n = bytes.len();
+        bytes[n - 8 - 4 - 8 - 8..n - 8 - 4 - 8].copy_from_slice(&100u64.to_le_bytes());
+        std::fs::write(f.path(), &bytes).unwrap();
+        assert!(matches!(open_err(f.path()), BagError::Corrupt { .. }));
+        // A missing file.
+        let missing = TempBag::new("missing");
+        assert!(matches!(open_err(missing.path()), BagError::Io { .. }));
+    }
+
+    #[test]
+    fn corrupted_summary_and_chunk_are_reported() {
+        let bag = TempBag::new("good");
+        write_bag(bag.path(), &small_rig(), 3, true);
+        let bytes = std::fs::read(bag.path()).unwrap();
+        let n = bytes.len();
+        let summary_start = u64_at(&bytes, n - 37 + 9) as usize;
+        let bad = TempBag::new("bad");
+
+        let mut b = bytes.clone();
+        b[summary_start + 20] ^= 0x40;
+        std::fs::write(bad.path(), &b).unwrap();
+        let e = open_err(bad.path());
+        assert!(
+            matches!(e, BagError::Corrupt { .. }) && e.to_string().contains("CRC"),
+            "{e}"
+        );
+
+        // Garbage in the middle of the first chunk's compressed records: the
+        // bag opens (its summary is intact), reading reports the chunk.
+        let chunk = BagReader::open(bag.path()).unwrap().chunks[0].clone();
+        let mid = (chunk.chunk_start_offset + chunk.chunk_length / 2) as usize;
+        let mut b = bytes.clone();
+        b[mid..mid + 16].copy_from_slice(&garbage(16, 3));
+        std::fs::write(bad.path(), &b).unwrap();
+        let items = read_all(bad.path());
+        let last = items.last().unwrap();
+        match last {
+            Err(BagError::Corrupt { detail, .. }) => {
+                assert!(
+                    detail.contains(&format!("chunk at byte {}", chunk.chunk_start_offset)),
+                    "{detail}"
+                )
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(items[..items.len() - 1].iter().all(Result::is_ok));
+    }
+
+    /// Overwrites 8 bytes at many places: every result is an error (at open
+    /// or while reading), or exactly the original frame sets (the bytes hit
+    /// were unused: header strings, message indexes, ...). Never a panic, a
+    /// hang or silently different data.
+    #[test]
+    fn corruption_anywhere_is_an_error_or_harmless() {
+        use std::io::Write;
+        let bag = TempBag::new("sweep");
+        write_bag(bag.path(), &small_rig(), 3, true);
+        let bytes = std::fs::read(bag.path()).unwrap();
+        let original: Vec<FrameSetRecord> = read_all(bag.path())
+            .into_iter()
+            .map(Result::unwrap)
+            .collect();
+        // Patch in place (rewriting the whole file is slow on some file systems).
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(bag.path())
+            .unwrap();
+        let mut patch = |at: usize, data: &[u8]| {
+            file.seek(SeekFrom::Start(at as u64)).unwrap();
+            file.write_all(data).unwrap();
+        };
+        let (mut errors, mut harmless) = (0, 0);
+        for at in (0..bytes.len() - 8).step_by(bytes.len() / 300 + 1) {
+            let bad: Vec<u8> = (0..8).map(|k| bytes[at + k] ^ 0xA5 ^ k as u8).collect();
+            patch(at, &bad);
+            let items: Vec<_> = match BagReader::open(bag.path()).and_then(|r| r.frame_sets()) {
+                Ok(iter) => iter.take(100).collect(),
+                Err(e) => vec![Err(e)],
+            };
+            patch(at, &bytes[at..at + 8]);
+            if items.iter().any(Result::is_err) {
+                errors += 1;
+            } else {
+                let sets: Vec<FrameSetRecord> = items.into_iter().map(Result::unwrap).collect();
+                assert_eq!(
+                    sets, original,
+                    "corruption at byte {at} changed the data silently"
+                );
+                harmless += 1;
+            }
+        }
+        assert!(errors > 100, "{errors} errors, {harmless} harmless");
+        assert_eq!(std::fs::read(bag.path()).unwrap(), bytes);
+    }
+
+    /// A hand-made channel for [`raw_bag`].
+    struct RawChannel {
+        topic: String,
+        schema: &'static str,
+        schema_data: Vec<u8>,
+        message_encoding: &'static str,
+    }
+
+    fn image_channel(i: usize) -> RawChannel {
+        RawChannel {
+            topic: image_topic(i),
+            schema: proto::RAW_IMAGE_SCHEMA,
+            schema_data: proto::raw_image_descriptor_set(),
+            message_encoding: PROTOBUF,
+        }
+    }
+
+    fn ground_truth_channel() -> RawChannel {
+        RawChannel {
+            topic: GROUND_TRUTH_TOPIC.into(),
+            schema: proto::POSE_IN_FRAME_SCHEMA,
+            schema_data: proto::pose_in_frame_descriptor_set(),
+            message_encoding: PROTOBUF,
+        }
+    }
+
+    /// Writes a bag by hand with the `mcap` writer: an optional rig.toml,
+    /// `channels`, and `messages` as (channel index, log time, bytes) in
+    /// file order.
+    fn raw_bag(
+        path: &Path,
+        rig_toml: Option<&str>,
+        channels: &[RawChannel],
+        messages: &[(usize, u64, Vec<u8>)],
+        options: mcap::WriteOptions,
+    ) {
+        let file = std::io::BufWriter::new(File::create(path).unwrap());
+        let mut w = options.create(file).unwrap();
+        if let Some(text) = rig_toml {
+            w.attach(&mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name: RIG_ATTACHMENT.into(),
+                media_type: "application/toml".into(),
+                data: text.as_bytes().into(),
+            })
+            .unwrap();
+        }
+        let ids: Vec<u16> = channels
+            .iter()
+            .map(|c| {
+                let schema = w.add_schema(c.schema, PROTOBUF, &c.schema_data).unwrap();
+                w.add_channel(schema, &c.topic, c.message_encoding, &Default::default())
+                    .unwrap()
+            })
+            .collect();
+        for (seq, (ch, t, data)) in messages.iter().enumerate() {
+            let header = mcap::records::MessageHeader {
+                channel_id: ids[*ch],
+                sequence: seq as u32,
+                log_time: *t,
+                publish_time: *t,
+            };
+            w.write_to_known_channel(&header, data).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    /// A correct image message of camera `i` at `t`, changed by `edit`.
+    fn image_msg(rig: &RigConfig, i: usize, t: u64, edit: impl FnOnce(&mut RawImage)) -> Vec<u8> {
+        let c = &rig.cameras[i];
+        let img = test_image(c, i, 0);
+        let mut msg = RawImage {
+            timestamp: Some(proto::timestamp_from_ns(t)),
+            frame_id: c.name.clone(),
+            width: c.width,
+            height: c.height,
+            encoding: MONO8.into(),
+            step: c.width,
+            data: img.data().to_vec(),
+        };
+        edit(&mut msg);
+        msg.encode_to_vec()
+    }
+
+    fn pose_msg(t: u64, frame_id: &str) -> Vec<u8> {
+        PoseInFrame {
+            timestamp: Some(proto::timestamp_from_ns(t)),
+            frame_id: frame_id.into(),
+            pose: Some(proto::Pose {
+                position: Some(proto::Vector3 {
+                    x: 1.0,
+                    y: 2.0,
+                    z: 3.0,
+                }),
+                orientation: Some(proto::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                }),
+            }),
+        }
+        .encode_to_vec()
+    }
+
+    /// Three complete sets at T0, T0+DT, T0+2DT (camera-major order per set).
+    fn good_messages(rig: &RigConfig) -> Vec<(usize, u64, Vec<u8>)> {
+        let mut m = Vec::new();
+        for s in 0..3u64 {
+            for i in 0..3 {
+                let t = T0 + s * DT;
+                m.push((i, t, image_msg(rig, i, t, |_| {})));
+            }
+        }
+        m
+    }
+
+    fn three_cameras() -> Vec<RawChannel> {
+        (0..3).map(image_channel).collect()
+    }
+
+    #[test]
+    fn hand_made_good_bag_reads() {
+        let rig = small_rig();
+        let bag = TempBag::new("handmade");
+        let toml = rig.to_toml_string();
+        raw_bag(
+            bag.path(),
+            Some(&toml),
+            &three_cameras(),
+            &good_messages(&rig),
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        assert_eq!(items.len(), 3);
+        assert!(items.iter().all(Result::is_ok));
+    }
+
+    #[test]
+    fn missing_or_extra_channel_is_named() {
+        let rig = small_rig();
+        let toml = rig.to_toml_string();
+        let bag = TempBag::new("missing-channel");
+        let msgs: Vec<_> = good_messages(&rig)
+            .into_iter()
+            .filter(|m| m.0 < 2)
+            .collect();
+        raw_bag(
+            bag.path(),
+            Some(&toml),
+            &three_cameras()[..2],
+            &msgs,
+            Default::default(),
+        );
+        match open_err(bag.path()) {
+            BagError::MissingChannel { topic, .. } => assert_eq!(topic, "/cam2/image"),
+            e => panic!("{e}"),
+        }
+        let mut channels = three_cameras();
+        channels.push(image_channel(3));
+        raw_bag(
+            bag.path(),
+            Some(&toml),
+            &channels,
+            &good_messages(&rig),
+            Default::default(),
+        );
+        match open_err(bag.path()) {
+            BagError::BadChannel { topic, .. } => assert_eq!(topic, "/cam3/image"),
+            e => panic!("{e}"),
+        }
+    }
+
+    #[test]
+    fn wrong_schema_or_message_encoding_is_named() {
+        let rig = small_rig();
+        let toml = rig.to_toml_string();
+        let bag = TempBag::new("bad-schema");
+        type Edit = fn(&mut RawChannel);
+        let cases: [(&str, Edit); 4] = [
+            ("schema name", |c| c.schema = "foxglove.CompressedImage"),
+            ("message encoding", |c| c.message_encoding = "json"),
+            ("schema data", |c| {
+                c.schema_data = b"not a descriptor".to_vec()
+            }),
+            ("pose schema for images", |c| {
+                c.schema_data = proto::pose_in_frame_descriptor_set()
+            }),
+        ];
+        for (what, edit) in cases {
+            let mut channels = three_cameras();
+            edit(&mut channels[1]);
+            raw_bag(
+                bag.path(),
+                Some(&toml),
+                &channels,
+                &good_messages(&rig),
+                Default::default(),
+            );
+            match open_err(bag.path()) {
+                BagError::BadChannel { topic, .. } => assert_eq!(topic, "/cam1/image", "{what}"),
+                e => panic!("{what}: {e}"),
+            }
+        }
+        // A ground-truth channel with the image schema.
+        let mut channels = three_cameras();
+        let mut gt = ground_truth_channel();
+        gt.schema = proto::RAW_IMAGE_SCHEMA;
+        channels.push(gt);
+        raw_bag(
+            bag.path(),
+            Some(&toml),
+            &channels,
+            &good_messages(&rig),
+            Default::default(),
+        );
+        assert!(
+            matches!(open_err(bag.path()), BagError::BadChannel { topic, .. } if topic == GROUND_TRUTH_TOPIC)
+        );
+    }
+
+    #[test]
+    fn missing_or_invalid_rig_is_named() {
+        let rig = small_rig();
+        let bag = TempBag::new("rig");
+        raw_bag(
+            bag.path(),
+            None,
+            &three_cameras(),
+            &good_messages(&rig),
+            Default::default(),
+        );
+        assert!(matches!(open_err(bag.path()), BagError::MissingRig { .. }));
+
+        raw_bag(
+            bag.path(),
+            Some("[[cameras]\nname ="),
+            &three_cameras(),
+            &[],
+            Default::default(),
+        );
+        let e = open_err(bag.path());
+        assert!(matches!(e, BagError::InvalidRig { .. }), "{e}");
+        assert!(e.to_string().contains("#rig.toml"), "{e}");
+
+        let mut broken = rig.clone();
+        broken.cameras[0].rotation_rig_cam[0][0] = 2.0;
+        let bad_rotation = broken.to_toml_string();
+        raw_bag(
+            bag.path(),
+            Some(&bad_rotation),
+            &three_cameras(),
+            &[],
+            Default::default(),
+        );
+        match open_err(bag.path()) {
+            BagError::InvalidRig { source, .. } => {
+                assert_eq!(source.key, "cameras[0].rotation_rig_cam", "{source}")
+            }
+            e => panic!("{e}"),
+        }
+
+        raw_bag(
+            bag.path(),
+            Some("\u{0}\u{ff}"),
+            &three_cameras(),
+            &[],
+            Default::default(),
+        );
+        let mut b = std::fs::read(bag.path()).unwrap();
+        // Make the attachment invalid UTF-8 (and zero its CRC, which then goes unchecked).
+        let p = b.windows(3).position(|w| w == [0u8, 0xC3, 0xBF]).unwrap();
+        b[p + 1] = 0xFF;
+        b[p + 2] = 0xFE;
+        b[p + 3..p + 7].copy_from_slice(&[0; 4]);
+        std::fs::write(bag.path(), &b).unwrap();
+        let e = open_err(bag.path());
+        assert!(e.to_string().contains("UTF-8"), "{e}");
+    }
+
+    /// Reads a hand-made bag whose set 1 (t = T0 + DT) message of camera 1 is
+    /// edited, and returns the error reported for it.
+    fn bad_message_error(edit: impl FnOnce(&mut RawImage)) -> BagError {
+        let rig = small_rig();
+        let bag = TempBag::new("bad-message");
+        let mut msgs = good_messages(&rig);
+        msgs[4] = (1, T0 + DT, image_msg(&rig, 1, T0 + DT, edit));
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        assert_eq!(items.len(), 2, "set 0, then the error, then nothing");
+        assert!(items[0].is_ok());
+        match items.into_iter().nth(1) {
+            Some(Err(e)) => {
+                let text = e.to_string();
+                assert!(text.contains(&*bag.path().to_string_lossy()), "{text}");
+                assert!(
+                    text.contains(&format!("/cam1/image message #1 (log time {} ns)", T0 + DT)),
+                    "{text}"
+                );
+                e
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    fn detail_of(e: BagError) -> String {
+        match e {
+            BagError::BadMessage { detail, .. } => detail,
+            e => panic!("{e}"),
+        }
+    }
+
+    #[test]
+    fn bad_messages_are_named() {
+        let d = detail_of(bad_message_error(|m| m.encoding = "rgb8".into()));
+        assert!(d.contains("rgb8") && d.contains("mono8"), "{d}");
+        let d = detail_of(bad_message_error(|m| {
+            m.data.pop();
+        }));
+        assert!(d.contains("bytes"), "{d}");
+        let d = detail_of(bad_message_error(|m| m.step += 2));
+        assert!(d.contains("step * height"), "{d}");
+        let d = detail_of(bad_message_error(|m| m.step -= 1));
+        assert!(d.contains("smaller than the width"), "{d}");
+        let d = detail_of(bad_message_error(|m| {
+            m.width = 8;
+            m.step = 8;
+            m.data.truncate(8 * 24);
+        }));
+        assert!(d.contains("rig.toml says"), "{d}");
+        let d = detail_of(bad_message_error(|m| m.frame_id = "left".into()));
+        assert!(d.contains("frame_id"), "{d}");
+        let d = detail_of(bad_message_error(|m| {
+            m.timestamp = Some(proto::timestamp_from_ns(T0))
+        }));
+        assert!(d.contains("differs from its log time"), "{d}");
+        let d = detail_of(bad_message_error(|m| m.timestamp = None));
+        assert!(d.contains("timestamp"), "{d}");
+    }
+
+    #[test]
+    fn padded_rows_are_kept_and_garbage_messages_named() {
+        let rig = small_rig();
+        let bag = TempBag::new("padded");
+        let mut msgs = good_messages(&rig);
+        let (w, h) = (
+            rig.cameras[2].width as usize,
+            rig.cameras[2].height as usize,
+        );
+        msgs[2] = (
+            2,
+            T0,
+            image_msg(&rig, 2, T0, |m| {
+                m.step = w as u32 + 3;
+                let img = test_image(&rig.cameras[2], 2, 0);
+                m.data = (0..h)
+                    .flat_map(|y| img.row(y).iter().copied().chain([0; 3]))
+                    .collect();
+            }),
+        );
+        msgs[7] = (1, T0 + 2 * DT, vec![0xFF; 40]);
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        let first = items[0].as_ref().unwrap();
+        assert_eq!(first.images[2].stride(), w + 3);
+        assert_eq!(
+            first.images[2].row(5),
+            test_image(&rig.cameras[2], 2, 0).row(5)
+        );
+        assert!(items[1].is_ok());
+        match &items[2] {
+            Err(BagError::BadMessage {
+                topic,
+                index,
+                detail,
+                ..
+            }) => {
+                assert_eq!((topic.as_str(), *index), ("/cam1/image", 2));
+                assert!(detail.contains("not a foxglove.RawImage"), "{detail}");
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(items.len(), 3);
+    }
+
+    #[test]
+    fn incomplete_set_is_reported_and_reading_goes_on() {
+        let rig = small_rig();
+        let bag = TempBag::new("incomplete");
+        let msgs: Vec<_> = good_messages(&rig)
+            .into_iter()
+            .filter(|&(i, t, _)| !(i == 2 && t == T0 + DT))
+            .collect();
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        assert_eq!(items.len(), 3);
+        assert_eq!(items[0].as_ref().unwrap().timestamp_ns, T0);
+        match &items[1] {
+            Err(
+                e @ BagError::IncompleteFrameSet {
+                    timestamp_ns,
+                    missing,
+                    ..
+                },
+            ) => {
+                assert_eq!(*timestamp_ns, T0 + DT);
+                assert_eq!(missing, &[rig.cameras[2].name.clone()]);
+                assert!(e.is_recoverable());
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(items[2].as_ref().unwrap().timestamp_ns, T0 + 2 * DT);
+        // A ground-truth pose with no images is a set missing every camera.
+        let mut msgs = good_messages(&rig);
+        msgs.insert(0, (3, T0 - DT, pose_msg(T0 - DT, WORLD_FRAME)));
+        let mut channels = three_cameras();
+        channels.push(ground_truth_channel());
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &channels,
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        assert!(
+            matches!(&items[0], Err(BagError::IncompleteFrameSet { missing, .. }) if missing.len() == 3)
+        );
+        assert_eq!(items.len(), 4);
+    }
+
+    #[test]
+    fn messages_out_of_file_order_are_assembled_by_time() {
+        let rig = small_rig();
+        let bag = TempBag::new("shuffled");
+        let mut msgs = good_messages(&rig);
+        // Reverse the file order, one message per chunk: chunks overlap in
+        // time and come in the wrong order.
+        msgs.reverse();
+        let options = mcap::WriteOptions::new().chunk_size(Some(1));
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &msgs,
+            options,
+        );
+        let reader = BagReader::open(bag.path()).unwrap();
+        assert!(reader.chunks.len() >= 9, "{} chunks", reader.chunks.len());
+        let sets: Vec<_> = reader.frame_sets().unwrap().map(Result::unwrap).collect();
+        let times: Vec<u64> = sets.iter().map(|s| s.timestamp_ns).collect();
+        assert_eq!(times, [T0, T0 + DT, T0 + 2 * DT]);
+        // All in one chunk, also reversed.
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        assert_eq!(items.len(), 3);
+        assert!(items.iter().all(Result::is_ok));
+    }
+
+    #[test]
+    fn duplicate_image_and_bad_ground_truth_are_named() {
+        let rig = small_rig();
+        let bag = TempBag::new("duplicate");
+        let mut msgs = good_messages(&rig);
+        msgs.insert(1, (0, T0, image_msg(&rig, 0, T0, |_| {})));
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        assert_eq!(items.len(), 1);
+        assert!(
+            matches!(&items[0], Err(BagError::BadMessage { index: 1, detail, .. }) if detail.contains("second"))
+        );
+
+        let mut channels = three_cameras();
+        channels.push(ground_truth_channel());
+        let mut msgs = good_messages(&rig);
+        msgs.push((3, T0, pose_msg(T0, "map")));
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &channels,
+            &msgs,
+            Default::default(),
+        );
+        let items = read_all(bag.path());
+        match &items[0] {
+            Err(BagError::BadMessage { topic, detail, .. }) => {
+                assert_eq!(topic, GROUND_TRUTH_TOPIC);
+                assert!(detail.contains("map"), "{detail}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn unchunked_bag_is_unsupported() {
+        let rig = small_rig();
+        let bag = TempBag::new("unchunked");
+        let options = mcap::WriteOptions::new().use_chunks(false);
+        raw_bag(
+            bag.path(),
+            Some(&rig.to_toml_string()),
+            &three_cameras(),
+            &good_messages(&rig),
+            options,
+        );
+        assert!(matches!(open_err(bag.path()), BagError::Unsupported { .. }));
+    }
+
+    /// Writes example bags for `scripts/check_bag.py` into
+    /// `$SPHEREVO_BAG_EXAMPLES` (default: `<temp>/spherevo-bag-examples`):
+    /// `good.mcap` (built-in rig, 640x480, 30 sets with ground truth), and
+    /// `missing-camera.mcap`, `rgb8.mcap`, which the script must reject.
+    /// `cargo test --release --lib bag::reader::tests::write_example_bags -- --ignored`
+    #[test]
+    #[ignore = "writes files for scripts/check_bag.py"]
+    fn write_example_bags() {
+        let dir = std::env::var_os("SPHEREVO_BAG_EXAMPLES")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| std::env::temp_dir().join("spherevo-bag-examples"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let rig = RigConfig::builtin_uav();
+        let good = dir.join("good.mcap");
+        write_bag(&good, &rig, 30, true);
+        let reader = BagReader::open(&good).unwrap();
+        assert_eq!(
+            reader.frame_sets().unwrap().filter(Result::is_ok).count(),
+            30
+        );
+
+        let toml = rig.to_toml_string();
+        let mut msgs = good_messages(&rig);
+        msgs.remove(5); // camera 2 of set 1
+        raw_bag(
+            &dir.join("missing-camera.mcap"),
+            Some(&toml),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        let mut msgs = good_messages(&rig);
+        msgs[4] = (
+            1,
+            T0 + DT,
+            image_msg(&rig, 1, T0 + DT, |m| m.encoding = "rgb8".into()),
+        );
+        raw_bag(
+            &dir.join("rgb8.mcap"),
+            Some(&toml),
+            &three_cameras(),
+            &msgs,
+            Default::default(),
+        );
+        eprintln!("wrote example bags to {}", dir.display());
+    }
+}

@@ -1,0 +1,335 @@
+//! [`BagWriter`]: records frame sets (and simulated ground truth) into an MCAP bag.
+//!
+//! On [`create`](BagWriter::create) the rig TOML is attached (`rig.toml`) and
+//! one `foxglove.RawImage` channel per camera is declared; the ground-truth
+//! channel is declared with its first pose, so recorded bags carry none.
+//! [`write_frame_set`](BagWriter::write_frame_set) checks the whole set before
+//! writing any of it (a rejected set leaves the bag unchanged) and reuses one
+//! message and one encode buffer (no allocation per set once warm): each image
+//! is copied row by row into the message, encoded, and handed to zstd.
+//! [`finish`](BagWriter::finish) writes the summary (indexes, statistics) and
+//! syncs the file; a bag dropped without `finish` still gets its summary from
+//! the `mcap` writer's `Drop`, but I/O errors are then lost.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Isometry3;
+use prost::Message as _;
+
+use super::proto::{self, RawImage};
+use super::{
+    image_topic, BagError, GROUND_TRUTH_TOPIC, MONO8, PROTOBUF, RIG_ATTACHMENT, WORLD_FRAME,
+};
+use crate::config::RigConfig;
+use crate::track::image::ImageView;
+
+/// Target uncompressed chunk size: one frame set of three 640x480 images
+/// (0.9 MB) fits in a chunk, and a reader holds only a few MB at a time.
+const CHUNK_SIZE: u64 = 4 << 20;
+
+struct CameraChannel {
+    name: String,
+    width: usize,
+    height: usize,
+    channel_id: u16,
+}
+
+/// Writes a bag; see the module doc of [`crate::bag`] for the layout.
+pub struct BagWriter {
+    path: PathBuf,
+    mcap: mcap::Writer<BufWriter<File>>,
+    cameras: Vec<CameraChannel>,
+    ground_truth_channel: Option<u16>,
+    last_timestamp_ns: Option<u64>,
+    frame_sets: u64,
+    /// Reused message (its `data` keeps its capacity) and encode buffer.
+    image_msg: RawImage,
+    encoded: Vec<u8>,
+}
+
+impl BagWriter {
+    /// Creates (truncates) `path`, attaches the rig as `rig.toml` and declares
+    /// the image channels `/cam{i}/image` of its cameras.
+    pub fn create(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
+        let path_buf = path.to_path_buf();
+        // The attachment must parse back, or the bag would not open.
+        let rig_toml = rig.to_toml_string();
+        RigConfig::from_toml_str(&rig_toml, &rig_attachment_path(path)).map_err(|source| {
+            BagError::InvalidRig {
+                path: path_buf.clone(),
+                source,
+            }
+        })?;
+        let file = File::create(path).map_err(|source| BagError::Io {
+            path: path_buf.clone(),
+            what: "cannot create the bag".into(),
+            source,
+        })?;
+        let mcap_err = |what: &str| {
+            let path = path_buf.clone();
+            let what = what.to_string();
+            move |source| BagError::Mcap { path, what, source }
+        };
+        let options = mcap::WriteOptions::new()
+            .library(format!("spherevo {}", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            // Single-threaded zstd: a recorder must not steal the cores of the
+            // real-time stages.
+            .compression_threads(0)
+            .chunk_size(Some(CHUNK_SIZE));
+        let mut mcap = options
+            .create(BufWriter::new(file))
+            .map_err(mcap_err("cannot start the MCAP file"))?;
+        mcap.attach(&mcap::Attachment {
+            log_time: 0,
+            create_time: 0,
+            name: RIG_ATTACHMENT.into(),
+            media_type: "application/toml".into(),
+            data: rig_toml.as_bytes().into(),
+        })
+        .map_err(mcap_err("cannot write the rig.toml attachment"))?;
+        let schema_id = mcap
+            .add_schema(
+                proto::RAW_IMAGE_SCHEMA,
+                PROTOBUF,
+                &proto::raw_image_descriptor_set(),
+            )
+            .map_err(mcap_err("cannot write the RawImage schema"))?;
+        let mut cameras = Vec::with_capacity(rig.cameras.len());
+        for (i, cam) in rig.cameras.iter().enumerate() {
+            let channel_id = mcap
+                .add_channel(schema_id, &image_topic(i), PROTOBUF, &BTreeMap::new())
+                .map_err(mcap_err("cannot write an image channel"))?;
+            cameras.push(CameraChannel {
+                name: cam.name.clone(),
+                width: cam.width as usize,
+                height: cam.height as usize,
+                channel_id,
+            });
+        }
+        Ok(Self {
+            path: path_buf,
+            mcap,
+            cameras,
+            ground_truth_channel: None,
+            last_timestamp_ns: None,
+            frame_sets: 0,
+            image_msg: RawImage {
+                encoding: MONO8.into(),
+                ..Default::default()
+            },
+            encoded: Vec::new(),
+        })
+    }
+
+    /// The bag file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Frame sets written so far.
+    pub fn frame_sets_written(&self) -> u64 {
+        self.frame_sets
+    }
+
+    /// Writes one frame set: `images[i]` is camera `i`'s image (its size must
+    /// be the rig's), all logged at `timestamp_ns` (mid-exposure), which must
+    /// increase from set to set. `ground_truth` is `T_world_rig` (simulated
+    /// bags). Rows are packed (`step == width`) whatever the view's stride.
+    pub fn write_frame_set(
+        &mut self,
+        timestamp_ns: u64,
+        images: &[ImageView<'_>],
+        ground_truth: Option<&Isometry3<f64>>,
+    ) -> Result<(), BagError> {
+        self.check_frame_set(timestamp_ns, images, ground_truth)?;
+        let stamp = proto::timestamp_from_ns(timestamp_ns);
+        let sequence = self.frame_sets as u32; // wraps after 2^32 sets, as MCAP allows
+        for (i, (cam, img)) in self.cameras.iter().zip(images).enumerate() {
+            let msg = &mut self.image_msg;
+            msg.timestamp = Some(stamp);
+            msg.frame_id.clone_from(&cam.name);
+            msg.width = cam.width as u32;
+            msg.height = cam.height as u32;
+            msg.step = cam.width as u32;
+            msg.data.clear();
+            for y in 0..img.height() {
+                msg.data.extend_from_slice(img.row(y));
+            }
+            self.encoded.clear();
+            msg.encode(&mut self.encoded)
+                .map_err(|e| BagError::InvalidInput {
+                    path: self.path.clone(),
+                    detail: format!("cannot encode the image of `{}`: {e}", cam.name),
+                })?;
+            let header = mcap::records::MessageHeader {
+                channel_id: cam.channel_id,
+                sequence,
+                log_time: timestamp_ns,
+                publish_time: timestamp_ns,
+            };
+            self.mcap
+                .write_to_known_channel(&header, &self.encoded)
+                .map_err(|source| BagError::Mcap {
+                    path: self.path.clone(),
+                    what: format!("cannot write {} at {timestamp_ns} ns", image_topic(i)),
+                    source,
+                })?;
+        }
+        if let Some(t_world_rig) = ground_truth {
+            self.write_ground_truth(timestamp_ns, sequence, t_world_rig)?;
+        }
+        self.last_timestamp_ns = Some(timestamp_ns);
+        self.frame_sets += 1;
+        Ok(())
+    }
+
+    fn check_frame_set(
+        &self,
+        timestamp_ns: u64,
+        images: &[ImageView<'_>],
+        ground_truth: Option<&Isometry3<f64>>,
+    ) -> Result<(), BagError> {
+        let invalid = |detail: String| BagError::InvalidInput {
+            path: self.path.clone(),
+            detail,
+        };
+        if images.len() != self.cameras.len() {
+            return Err(invalid(format!(
+                "frame set at {timestamp_ns} ns has {} images, the rig has {} cameras",
+                images.len(),
+                self.cameras.len()
+            )));
+        }
+        if let Some(last) = self.last_timestamp_ns {
+            if timestamp_ns <= last {
+                return Err(invalid(format!(
+                    "frame set timestamps must increase: {timestamp_ns} ns after {last} ns"
+                )));
+            }
+        }
+        for (cam, img) in self.cameras.iter().zip(images) {
+            if (img.width(), img.height()) != (cam.width, cam.height) {
+                return Err(invalid(format!(
+                    "camera `{}` is {}x{} in the rig, its image at {timestamp_ns} ns is {}x{}",
+                    cam.name,
+                    cam.width,
+                    cam.height,
+                    img.width(),
+                    img.height()
+                )));
+            }
+        }
+        if let Some(t) = ground_truth {
+            let q = t.rotation.quaternion();
+            let finite = t.translation.vector.iter().all(|v| v.is_finite())
+                && q.coords.iter().all(|v| v.is_finite());
+            if !finite || (q.norm() - 1.0).abs() > 1e-6 {
+                return Err(invalid(format!(
+                    "ground truth at {timestamp_ns} ns is not a finite rigid motion"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    fn write_ground_truth(
+        &mut self,
+        timestamp_ns: u64,
+        sequence: u32,
+        t_world_rig: &Isometry3<f64>,
+    ) -> Result<(), BagError> {
+        let mcap_err = |what: &str| {
+            let path = self.path.clone();
+            let what = what.to_string();
+            move |source| BagError::Mcap { path, what, source }
+        };
+        let channel_id = match self.ground_truth_channel {
+            Some(id) => id,
+            None => {
+                let schema_id = self
+                    .mcap
+                    .add_schema(
+                        proto::POSE_IN_FRAME_SCHEMA,
+                        PROTOBUF,
+                        &proto::pose_in_frame_descriptor_set(),
+                    )
+                    .map_err(mcap_err("cannot write the PoseInFrame schema"))?;
+                let id = self
+                    .mcap
+                    .add_channel(schema_id, GROUND_TRUTH_TOPIC, PROTOBUF, &BTreeMap::new())
+                    .map_err(mcap_err("cannot write the ground-truth channel"))?;
+                self.ground_truth_channel = Some(id);
+                id
+            }
+        };
+        let p = &t_world_rig.translation.vector;
+        let q = t_world_rig.rotation.quaternion();
+        let msg = proto::PoseInFrame {
+            timestamp: Some(proto::timestamp_from_ns(timestamp_ns)),
+            frame_id: WORLD_FRAME.into(),
+            pose: Some(proto::Pose {
+                position: Some(proto::Vector3 {
+                    x: p.x,
+                    y: p.y,
+                    z: p.z,
+                }),
+                orientation: Some(proto::Quaternion {
+                    x: q.i,
+                    y: q.j,
+                    z: q.k,
+                    w: q.w,
+                }),
+            }),
+        };
+        self.encoded.clear();
+        msg.encode(&mut self.encoded)
+            .map_err(|e| BagError::InvalidInput {
+                path: self.path.clone(),
+                detail: format!("cannot encode the ground truth: {e}"),
+            })?;
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time: timestamp_ns,
+            publish_time: timestamp_ns,
+        };
+        self.mcap
+            .write_to_known_channel(&header, &self.encoded)
+            .map_err(mcap_err("cannot write the ground truth"))
+    }
+
+    /// Writes the summary section and footer, flushes and syncs the file.
+    /// Returns the number of frame sets written.
+    pub fn finish(mut self) -> Result<u64, BagError> {
+        self.mcap.finish().map_err(|source| BagError::Mcap {
+            path: self.path.clone(),
+            what: "cannot write the summary".into(),
+            source,
+        })?;
+        let io_err = |what: &str, source| BagError::Io {
+            path: self.path.clone(),
+            what: what.into(),
+            source,
+        };
+        let file = self
+            .mcap
+            .into_inner()
+            .into_inner()
+            .map_err(|e| io_err("cannot flush the bag", e.into_error()))?;
+        file.sync_all()
+            .map_err(|e| io_err("cannot sync the bag", e))?;
+        Ok(self.frame_sets)
+    }
+}
+
+/// The path named in errors about a bag's `rig.toml` (`<bag>#rig.toml`).
+pub(super) fn rig_attachment_path(bag: &Path) -> PathBuf {
+    let mut s = bag.as_os_str().to_owned();
+    s.push("#");
+    s.push(RIG_ATTACHMENT);
+    PathBuf::from(s)
+}

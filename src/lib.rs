@@ -11,5 +11,6 @@ pub mod bench;
 pub mod config;
 pub mod experiment;
 pub mod geometry;
+pub mod pipeline;
 pub mod sim;
 pub mod track;

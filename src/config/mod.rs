@@ -180,6 +180,12 @@ pub struct Config {
     pub cameras: Vec<CameraConfig>,
     #[serde(default)]
     pub estimator: EstimatorConfig,
+    #[serde(default)]
+    pub tracker: crate::pipeline::TrackerConfig,
+    #[serde(default)]
+    pub odometry: crate::pipeline::OdometryConfig,
+    #[serde(default)]
+    pub threads: crate::pipeline::ThreadsConfig,
 }
 
 /// Parses TOML text into `T`, reporting the key path of any error.
@@ -246,6 +252,9 @@ impl Config {
         Self {
             cameras: rig.cameras,
             estimator: EstimatorConfig::default(),
+            tracker: Default::default(),
+            odometry: Default::default(),
+            threads: Default::default(),
         }
     }
 
@@ -284,7 +293,13 @@ impl Config {
                 "expected a positive length in metres",
             ));
         }
-        Ok(())
+        crate::pipeline::PipelineOptions::from_config(self)
+            .validate()
+            .map_err(|(key, message)| ConfigError {
+                file: file.to_path_buf(),
+                key,
+                message,
+            })
     }
 }
 
@@ -478,6 +493,11 @@ mod tests {
         }
         let cfg = Config::load(&dir.join("spherevo.toml")).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(cfg.cameras.len(), 3);
+        // The commented example states the defaults: keep them in step.
+        assert_eq!(cfg.estimator, EstimatorConfig::default());
+        assert_eq!(cfg.tracker, crate::pipeline::TrackerConfig::default());
+        assert_eq!(cfg.odometry, crate::pipeline::OdometryConfig::default());
+        assert_eq!(cfg.threads, crate::pipeline::ThreadsConfig::default());
         let rig = Rig::builtin_uav();
         assert_eq!(rig.cameras[0].r_rig_cam, Rotation3::identity());
     }

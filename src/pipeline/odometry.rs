@@ -1,0 +1,871 @@
+//! The estimation stage: keyframe-based motion estimation, scale propagation
+//! and trajectory integration (paper Sec. IV-B), on rig-frame bearings of
+//! tracked features. Single-threaded and deterministic; the runner feeds it
+//! one assembled frame set at a time.
+//!
+//! # Per frame set `c`
+//! 1. **Correspondences** with the current keyframe `K`: per camera, the
+//!    features alive in both (same tracker id), by a merge of the two
+//!    id-sorted lists: `b_K <-> b_c`.
+//! 2. **Motion** `(R_c_K, t_c_K)`, `t` unit: the configured
+//!    [`RigMotionEstimator`] (five-point RANSAC on the sphere, LM, optional
+//!    generalized refinement).
+//! 3. **Scale** `s` (metres of `t_c_K`): `K` carries metric points (in rig
+//!    frame `K`, triangulated between earlier keyframes and fused); each
+//!    inlier with a point observes `s` linearly (resection,
+//!    [`structure`](super::structure) module doc), robustly combined.
+//!    The first keyframe pair after a (re)start has no structure: its length
+//!    is `estimator.initial_baseline_m` (or the last known speed times the
+//!    elapsed time after a reset), the frame sets before it get the same
+//!    length scaled by their parallax (flagged `SCALE_UNOBSERVED`).
+//! 4. **Pose** (Eq. 2, `geometry::scale::integrate`):
+//!    `T_world_c = T_world_K (R_c_K, s t_c_K)^-1`. A pure rotation keeps the
+//!    position and updates the orientation (`s = 0`).
+//! 5. **Keyframe** when the median rotation-compensated parallax
+//!    `angle(R_c_K b_K, b_c)` over the inliers exceeds
+//!    `odometry.keyframe_parallax_deg`, or the inliers fall below
+//!    `keyframe_min_tracked_ratio` of the keyframe's features. The pair's
+//!    scale is re-measured against `K`'s structure (`scale_method`:
+//!    resection as above, or the paper's ratio of the points triangulated
+//!    from `(K_prev -> K)` and from `(K -> c)`, `geometry::scale::scale_ratio`,
+//!    iterated to a fixed point because the camera offsets make a
+//!    triangulation not exactly proportional to the scale). Then every
+//!    inlier is triangulated at that scale with the true camera centres, the
+//!    point `K` knew is carried into frame `c` (`X_c = R X_K + s t`, its
+//!    variance inflated by 0.3 % of the depth per keyframe), and the two are
+//!    fused by inverse variance (paper: "the 3D points should be updated
+//!    using correspondences of all the frames").
+//! 6. **Failure** (too few correspondences, no consensus): the last pose is
+//!    repeated, flagged `LOST`; after `odometry.max_failures` consecutive
+//!    failures the trajectory is re-initialised (`reset_counter` += 1): the
+//!    next frame set with enough features becomes the first keyframe of a new
+//!    trajectory anchored at the last pose.
+//!
+//! Covariances: [`covariance`](super::covariance). Every buffer is sized at
+//! construction or grows to the feature count once; the steady state does
+//! not allocate.
+
+// `!(a > b)` is deliberate throughout: it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+use nalgebra::{Isometry3, Matrix6, Vector3};
+
+use super::covariance::{inflate, propagate, relative_covariance, upper_triangle};
+use super::frontend::CameraFeatures;
+use super::options::{OdometryConfig, PipelineOptions, ScaleMethod};
+use super::structure::{
+    fuse, robust_weighted_mean, scale_observation, triangulate_metric, MIN_OBSERVATIONS,
+};
+use super::{PoseEstimate, PoseStatus, MAX_CAMERAS};
+use crate::config::Rig;
+use crate::geometry::rig_motion::{RigMotion, RigMotionEstimator};
+use crate::geometry::scale::{integrate, scale_ratio};
+use crate::geometry::{angle_between_deg, RelPose};
+
+/// Inliers a camera needs to count in `cameras_used`.
+pub const MIN_CAMERA_INLIERS: usize = 10;
+/// Relative depth standard deviation added to a point per keyframe it is
+/// carried over (motion errors the point's own variance does not know).
+const CARRY_REL_SIGMA: f64 = 0.003;
+/// Points whose depth sigma exceeds this fraction of their depth are dropped.
+const MAX_REL_SIGMA: f64 = 0.25;
+/// Points beyond this distance are dropped, metres.
+const MAX_DEPTH_M: f64 = 500.0;
+/// Model-error floor of one keyframe-to-frame motion (rotation, translation
+/// direction, relative scale): the information of the epipolar fit alone
+/// ignores tracking biases, structure and calibration errors, and is 10-20x
+/// too confident; these values make the propagated sigmas match the errors
+/// measured on the built-in rendered flight.
+const MODEL_ROT_SIGMA_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
+const MODEL_DIR_SIGMA_RAD: f64 = 0.01;
+const MODEL_REL_SCALE_SIGMA: f64 = 0.01;
+/// Position and angle variance added per frame set while lost.
+const LOST_VAR_M2: f64 = 0.05 * 0.05;
+const LOST_VAR_RAD2: f64 = 0.01 * 0.01;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct KfFeature {
+    id: u64,
+    /// Rig-frame bearing at the keyframe.
+    bearing: Vector3<f64>,
+    /// Metric point in rig frame K; valid when `var` is finite.
+    point: Vector3<f64>,
+    /// Depth variance, m^2 (infinite: no point).
+    var: f64,
+}
+
+#[derive(Debug, Clone)]
+struct Keyframe {
+    timestamp_ns: u64,
+    t_world_rig: Isometry3<f64>,
+    cov: Matrix6<f64>,
+    /// Per camera, sorted by id.
+    cams: Vec<Vec<KfFeature>>,
+    num_features: usize,
+    num_points: usize,
+}
+
+impl Keyframe {
+    fn new(n_cams: usize, capacity: usize) -> Self {
+        Self {
+            timestamp_ns: 0,
+            t_world_rig: Isometry3::identity(),
+            cov: Matrix6::zeros(),
+            cams: (0..n_cams).map(|_| Vec::with_capacity(capacity)).collect(),
+            num_features: 0,
+            num_points: 0,
+        }
+    }
+}
+
+/// Counters of the estimation stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct OdometryStats {
+    pub frames: u64,
+    pub keyframes: u64,
+    /// Frame sets whose motion could not be estimated.
+    pub failures: u64,
+    pub resets: u32,
+    pub pure_rotations: u64,
+    /// Frame sets whose scale came from the constant-speed fallback.
+    pub scale_fallbacks: u64,
+}
+
+/// The estimation stage's state (see module doc).
+pub struct Odometry {
+    opts: OdometryConfig,
+    initial_baseline_m: f64,
+    min_inliers: usize,
+    estimator: RigMotionEstimator,
+    centres: Vec<Vector3<f64>>,
+    n_cams: usize,
+    sigma_rad: f64,
+    threshold_rad: f64,
+    kf: Keyframe,
+    next: Keyframe,
+    has_kf: bool,
+    /// A metric reference exists (the first pair after a start was made).
+    scale_known: bool,
+    /// Last measured speed, m/s (keyframe pair length / duration).
+    speed_m_s: Option<f64>,
+    last_pose: Isometry3<f64>,
+    last_cov: Matrix6<f64>,
+    failures: u32,
+    reset_counter: u32,
+    stats: OdometryStats,
+    // Scratch (reused every frame set).
+    b_k: Vec<Vector3<f64>>,
+    b_c: Vec<Vector3<f64>>,
+    cam_idx: Vec<u8>,
+    kf_ref: Vec<u32>,
+    cur_ref: Vec<u32>,
+    cam_range: [(usize, usize); MAX_CAMERAS],
+    mask: Vec<bool>,
+    values: Vec<f64>,
+    obs: Vec<(f64, f64)>,
+    xs: Vec<Vector3<f64>>,
+    ys: Vec<Vector3<f64>>,
+}
+
+/// The scale of one frame set and how it was obtained.
+#[derive(Debug, Clone, Copy)]
+struct ScaleChoice {
+    scale: f64,
+    var: f64,
+    observed: bool,
+    fallback: bool,
+}
+
+impl Odometry {
+    pub fn new(opts: &PipelineOptions, rig: &Rig) -> Self {
+        let n_cams = rig.cameras.len().min(MAX_CAMERAS);
+        let per_cam = opts.tracker.max_features.max(1) as usize;
+        let cap = per_cam * n_cams;
+        let focal = rig.mean_focal_px().max(1e-9);
+        Self {
+            opts: opts.odometry.clone(),
+            initial_baseline_m: opts.estimator.initial_baseline_m,
+            min_inliers: opts.estimator.min_inliers as usize,
+            estimator: RigMotionEstimator::new(&opts.estimator, rig),
+            centres: rig.centres_rig(),
+            n_cams,
+            sigma_rad: opts.odometry.bearing_sigma_px / focal,
+            threshold_rad: opts.estimator.ransac_threshold_px / focal,
+            kf: Keyframe::new(n_cams, per_cam),
+            next: Keyframe::new(n_cams, per_cam),
+            has_kf: false,
+            scale_known: false,
+            speed_m_s: None,
+            last_pose: Isometry3::identity(),
+            last_cov: Matrix6::zeros(),
+            failures: 0,
+            reset_counter: 0,
+            stats: OdometryStats::default(),
+            b_k: Vec::with_capacity(cap),
+            b_c: Vec::with_capacity(cap),
+            cam_idx: Vec::with_capacity(cap),
+            kf_ref: Vec::with_capacity(cap),
+            cur_ref: Vec::with_capacity(cap),
+            cam_range: [(0, 0); MAX_CAMERAS],
+            mask: Vec::with_capacity(cap),
+            values: Vec::with_capacity(cap),
+            obs: Vec::with_capacity(cap),
+            xs: Vec::with_capacity(cap),
+            ys: Vec::with_capacity(cap),
+        }
+    }
+
+    pub fn stats(&self) -> OdometryStats {
+        self.stats
+    }
+
+    pub fn reset_counter(&self) -> u32 {
+        self.reset_counter
+    }
+
+    /// Forgets everything: the next frame set starts a new world at identity.
+    pub fn restart(&mut self) {
+        self.has_kf = false;
+        self.scale_known = false;
+        self.speed_m_s = None;
+        self.last_pose = Isometry3::identity();
+        self.last_cov = Matrix6::zeros();
+        self.failures = 0;
+        self.reset_counter = 0;
+        self.stats = OdometryStats::default();
+    }
+
+    /// Processes one frame set (`cams[k]` is camera `k`; missing or `!ok`
+    /// cameras contribute nothing) and returns the pose to publish.
+    pub fn process(
+        &mut self,
+        sequence: u64,
+        timestamp_ns: u64,
+        cams: &[CameraFeatures],
+    ) -> PoseEstimate {
+        self.stats.frames += 1;
+        if !self.has_kf {
+            return self.try_start(sequence, timestamp_ns, cams);
+        }
+        match self.track(sequence, timestamp_ns, cams) {
+            Some(pose) => pose,
+            None => self.fail(sequence, timestamp_ns),
+        }
+    }
+
+    fn camera<'a>(&self, cams: &'a [CameraFeatures], k: usize) -> Option<&'a CameraFeatures> {
+        cams.get(k).filter(|c| c.ok && c.camera == k)
+    }
+
+    fn pose_estimate(
+        &self,
+        sequence: u64,
+        timestamp_ns: u64,
+        status: PoseStatus,
+        inliers: usize,
+        cameras_used: usize,
+    ) -> PoseEstimate {
+        PoseEstimate {
+            sequence,
+            timestamp_ns,
+            t_world_rig: self.last_pose,
+            status,
+            inliers: inliers as u32,
+            cameras_used: cameras_used as u32,
+            reset_counter: self.reset_counter,
+            covariance: upper_triangle(&self.last_cov),
+        }
+    }
+
+    /// No keyframe: start one if the frame set has enough features.
+    fn try_start(
+        &mut self,
+        sequence: u64,
+        timestamp_ns: u64,
+        cams: &[CameraFeatures],
+    ) -> PoseEstimate {
+        let total: usize = (0..self.n_cams)
+            .filter_map(|k| self.camera(cams, k))
+            .map(|c| c.features.len())
+            .sum();
+        if total < self.opts.min_init_features as usize {
+            return self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0);
+        }
+        let (mut n, mut used) = (0usize, 0usize);
+        for k in 0..self.n_cams {
+            self.kf.cams[k].clear();
+            let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) else {
+                continue;
+            };
+            used += usize::from(!c.features.is_empty());
+            for f in &c.features {
+                self.kf.cams[k].push(KfFeature {
+                    id: f.id,
+                    bearing: f.bearing_rig,
+                    point: Vector3::zeros(),
+                    var: f64::INFINITY,
+                });
+            }
+            n += c.features.len();
+        }
+        self.kf.timestamp_ns = timestamp_ns;
+        self.kf.t_world_rig = self.last_pose;
+        self.kf.cov = self.last_cov;
+        self.kf.num_features = n;
+        self.kf.num_points = 0;
+        self.has_kf = true;
+        self.scale_known = false;
+        self.failures = 0;
+        self.stats.keyframes += 1;
+        self.pose_estimate(
+            sequence,
+            timestamp_ns,
+            PoseStatus::OK | PoseStatus::SCALE_UNOBSERVED,
+            0,
+            used,
+        )
+    }
+
+    fn fail(&mut self, sequence: u64, timestamp_ns: u64) -> PoseEstimate {
+        self.failures += 1;
+        self.stats.failures += 1;
+        self.last_cov = inflate(&self.last_cov, LOST_VAR_M2, LOST_VAR_RAD2);
+        if self.failures >= self.opts.max_failures {
+            // Re-initialise: the next frame set with features starts a new
+            // trajectory at the last pose.
+            self.has_kf = false;
+            self.scale_known = false;
+            self.failures = 0;
+            self.reset_counter += 1;
+            self.stats.resets += 1;
+        }
+        self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0)
+    }
+
+    /// Merge of the keyframe's and the frame set's id-sorted feature lists.
+    fn build_correspondences(&mut self, cams: &[CameraFeatures]) {
+        self.b_k.clear();
+        self.b_c.clear();
+        self.cam_idx.clear();
+        self.kf_ref.clear();
+        self.cur_ref.clear();
+        for k in 0..self.n_cams {
+            let start = self.b_k.len();
+            if let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) {
+                let kf = &self.kf.cams[k];
+                let (mut i, mut j) = (0usize, 0usize);
+                while i < kf.len() && j < c.features.len() {
+                    let (a, b) = (kf[i].id, c.features[j].id);
+                    if a == b {
+                        self.b_k.push(kf[i].bearing);
+                        self.b_c.push(c.features[j].bearing_rig);
+                        self.cam_idx.push(k as u8);
+                        self.kf_ref.push(i as u32);
+                        self.cur_ref.push(j as u32);
+                        i += 1;
+                        j += 1;
+                    } else if a < b {
+                        i += 1;
+                    } else {
+                        j += 1;
+                    }
+                }
+            }
+            self.cam_range[k] = (start, self.b_k.len());
+        }
+    }
+
+    fn track(
+        &mut self,
+        sequence: u64,
+        timestamp_ns: u64,
+        cams: &[CameraFeatures],
+    ) -> Option<PoseEstimate> {
+        self.build_correspondences(cams);
+        if self.b_k.len() < self.min_inliers.max(8) {
+            return None;
+        }
+        let m = self
+            .estimator
+            .estimate(&self.b_k, &self.b_c, &self.cam_idx)
+            .ok()?;
+        if m.num_inliers < self.min_inliers
+            || (!m.pure_rotation && !(m.pose.translation.norm() > 0.5))
+        {
+            return None;
+        }
+        self.mask.clear();
+        self.mask.extend_from_slice(self.estimator.inliers());
+        if self.mask.len() != self.b_k.len() {
+            return None;
+        }
+        self.failures = 0;
+
+        // Per-camera support and median parallax over the inliers.
+        let mut per_cam = [0usize; MAX_CAMERAS];
+        self.values.clear();
+        for j in 0..self.b_k.len() {
+            if self.mask[j] {
+                per_cam[usize::from(self.cam_idx[j])] += 1;
+                self.values.push(angle_between_deg(
+                    &(m.pose.rotation * self.b_k[j]),
+                    &self.b_c[j],
+                ));
+            }
+        }
+        let cameras_used = per_cam.iter().filter(|&&n| n >= MIN_CAMERA_INLIERS).count();
+        let parallax_deg = if self.values.is_empty() {
+            0.0
+        } else {
+            let mid = self.values.len() / 2;
+            *self
+                .values
+                .select_nth_unstable_by(mid, |a, b| a.total_cmp(b))
+                .1
+        };
+        let dt_s = timestamp_ns.saturating_sub(self.kf.timestamp_ns) as f64 * 1e-9;
+
+        let mut status = PoseStatus::OK;
+        if cameras_used < self.n_cams || m.num_inliers < 2 * self.min_inliers {
+            status.insert(PoseStatus::DEGRADED);
+        }
+        let mut sc = self.frame_scale(&m, parallax_deg, dt_s);
+
+        let o = &self.opts;
+        let first_pair = !self.scale_known;
+        let kf_parallax = if first_pair {
+            o.first_keyframe_parallax_deg
+        } else {
+            o.keyframe_parallax_deg
+        };
+        let by_parallax = !m.pure_rotation && parallax_deg >= kf_parallax;
+        let by_count =
+            (m.num_inliers as f64) < o.keyframe_min_tracked_ratio * self.kf.num_features as f64;
+        let promote = if first_pair {
+            !m.pure_rotation
+                && (by_parallax || (by_count && parallax_deg >= 2.0 * o.min_triangulation_deg))
+        } else {
+            by_parallax || by_count
+        };
+        if promote && !m.pure_rotation {
+            if first_pair {
+                sc = ScaleChoice {
+                    scale: match self.speed_m_s {
+                        Some(v) if dt_s > 0.0 => v * dt_s,
+                        _ => self.initial_baseline_m,
+                    },
+                    var: 0.0,
+                    observed: false,
+                    fallback: false,
+                };
+            } else if self.opts.scale_method == ScaleMethod::Ratio && sc.observed {
+                if let Some(s) = self.ratio_scale(&m.pose, sc.scale) {
+                    sc.scale = s;
+                }
+            }
+        }
+        if !sc.observed && !m.pure_rotation {
+            status.insert(PoseStatus::SCALE_UNOBSERVED);
+        }
+        if sc.fallback {
+            status.insert(PoseStatus::DEGRADED);
+            self.stats.scale_fallbacks += 1;
+        }
+        if m.pure_rotation {
+            self.stats.pure_rotations += 1;
+        }
+
+        let pose_c = integrate(&self.kf.t_world_rig, &m.pose, sc.scale);
+        let mut cov_rel = relative_covariance(&m.information, m.num_inliers, self.threshold_rad);
+        for i in 0..3 {
+            cov_rel[(i, i)] += MODEL_ROT_SIGMA_RAD * MODEL_ROT_SIGMA_RAD;
+        }
+        for i in 3..5 {
+            cov_rel[(i, i)] += MODEL_DIR_SIGMA_RAD * MODEL_DIR_SIGMA_RAD;
+        }
+        let scale_var = sc.var + (MODEL_REL_SCALE_SIGMA * sc.scale).powi(2);
+        let cov_c = propagate(
+            &self.kf.cov,
+            &self.kf.t_world_rig,
+            &m.pose,
+            sc.scale,
+            scale_var,
+            &cov_rel,
+        );
+        self.last_pose = pose_c;
+        self.last_cov = cov_c;
+
+        if promote {
+            self.make_keyframe(cams, &m.pose, sc.scale, m.pure_rotation, timestamp_ns);
+            if first_pair {
+                self.scale_known = true;
+            }
+            if !m.pure_rotation && !sc.fallback && dt_s > 0.0 {
+                self.speed_m_s = Some(sc.scale / dt_s);
+            }
+        }
+        Some(self.pose_estimate(sequence, timestamp_ns, status, m.num_inliers, cameras_used))
+    }
+
+    /// Scale of the motion K -> c for publishing (module doc, step 3).
+    fn frame_scale(&mut self, m: &RigMotion, parallax_deg: f64, dt_s: f64) -> ScaleChoice {
+        if m.pure_rotation {
+            return ScaleChoice {
+                scale: 0.0,
+                var: 0.0,
+                observed: true,
+                fallback: false,
+            };
+        }
+        if !self.scale_known {
+            let scale = match self.speed_m_s {
+                Some(v) if dt_s > 0.0 => v * dt_s,
+                _ => {
+                    self.initial_baseline_m
+                        * (parallax_deg / self.opts.first_keyframe_parallax_deg).clamp(0.0, 1.5)
+                }
+            };
+            return ScaleChoice {
+                scale,
+                var: (0.3 * scale).powi(2),
+                observed: false,
+                fallback: false,
+            };
+        }
+        if self.kf.num_points >= MIN_OBSERVATIONS {
+            if let Some(r) = self.resect(&m.pose) {
+                if r.0 > 0.0 {
+                    return ScaleChoice {
+                        scale: r.0,
+                        var: r.1,
+                        observed: true,
+                        fallback: false,
+                    };
+                }
+            }
+        }
+        let scale = match self.speed_m_s {
+            Some(v) if dt_s > 0.0 => v * dt_s,
+            _ => {
+                self.initial_baseline_m
+                    * (parallax_deg / self.opts.keyframe_parallax_deg).clamp(0.0, 1.5)
+            }
+        };
+        ScaleChoice {
+            scale,
+            var: (0.3 * scale).powi(2),
+            observed: false,
+            fallback: true,
+        }
+    }
+
+    /// Robust resection scale `(s, var_s)` of `pose` from the keyframe's points.
+    fn resect(&mut self, pose: &RelPose) -> Option<(f64, f64)> {
+        self.obs.clear();
+        for j in 0..self.b_k.len() {
+            if !self.mask[j] {
+                continue;
+            }
+            let k = usize::from(self.cam_idx[j]);
+            let f = &self.kf.cams[k][self.kf_ref[j] as usize];
+            if !f.var.is_finite() {
+                continue;
+            }
+            if let Some(o) = scale_observation(
+                pose,
+                &self.centres[k],
+                &f.point,
+                f.var,
+                &self.b_c[j],
+                self.sigma_rad,
+            ) {
+                self.obs.push(o);
+            }
+        }
+        let r = robust_weighted_mean(&mut self.obs, &mut self.values)?;
+        Some((r.value, r.sigma * r.sigma))
+    }
+
+    /// The paper's scale: ratio of the keyframe's points to the points
+    /// triangulated from (K -> c), iterated from `s0` (module doc, step 5).
+    fn ratio_scale(&mut self, pose: &RelPose, s0: f64) -> Option<f64> {
+        let min_angle = self.opts.min_triangulation_deg.to_radians();
+        let r_k_c = pose.rotation.inverse();
+        let mut s = s0;
+        for _ in 0..4 {
+            self.xs.clear();
+            self.ys.clear();
+            for j in 0..self.b_k.len() {
+                if !self.mask[j] {
+                    continue;
+                }
+                let k = usize::from(self.cam_idx[j]);
+                let f = &self.kf.cams[k][self.kf_ref[j] as usize];
+                if !f.var.is_finite() {
+                    continue;
+                }
+                let Some(t) = triangulate_metric(
+                    pose,
+                    s,
+                    &self.centres[k],
+                    &self.b_k[j],
+                    &self.b_c[j],
+                    self.sigma_rad,
+                ) else {
+                    continue;
+                };
+                if t.angle_rad < min_angle {
+                    continue;
+                }
+                self.xs.push(f.point);
+                self.ys.push(r_k_c * (t.x_c - pose.translation * s));
+            }
+            let r = scale_ratio(&self.xs, &self.ys, &mut self.values)
+                .ok()?
+                .scale;
+            s *= r;
+            if !(s.is_finite() && s > 0.0) {
+                return None;
+            }
+            if (r - 1.0).abs() < 1e-6 {
+                break;
+            }
+        }
+        Some(s)
+    }
+
+    /// Makes frame set `c` the keyframe (module doc, step 5).
+    fn make_keyframe(
+        &mut self,
+        cams: &[CameraFeatures],
+        pose: &RelPose,
+        scale: f64,
+        pure_rotation: bool,
+        timestamp_ns: u64,
+    ) {
+        let min_angle = self.opts.min_triangulation_deg.to_radians();
+        let t_m = pose.translation * scale;
+        let (mut n, mut n_pts) = (0usize, 0usize);
+        for k in 0..self.n_cams {
+            self.next.cams[k].clear();
+            let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) else {
+                continue;
+            };
+            let centre = self.centres[k];
+            let (mut j, end) = self.cam_range[k];
+            for (i, f) in c.features.iter().enumerate() {
+                let mut point = None;
+                if j < end && self.cur_ref[j] as usize == i {
+                    if self.mask[j] {
+                        let old = &self.kf.cams[k][self.kf_ref[j] as usize];
+                        let carried = old.var.is_finite().then(|| {
+                            let x_c = pose.rotation * old.point + t_m;
+                            let d_k = (old.point - centre).norm().max(1e-9);
+                            let d_c = (x_c - centre).norm();
+                            let var =
+                                old.var * (d_c / d_k).powi(2) + (CARRY_REL_SIGMA * d_c).powi(2);
+                            (x_c, var)
+                        });
+                        let fresh = if pure_rotation || !(scale > 0.0) {
+                            None
+                        } else {
+                            triangulate_metric(
+                                pose,
+                                scale,
+                                &centre,
+                                &self.b_k[j],
+                                &self.b_c[j],
+                                self.sigma_rad,
+                            )
+                            .filter(|t| t.angle_rad >= min_angle)
+                        };
+                        point = match (carried, fresh) {
+                            (Some(a), Some(b)) => fuse(&a.0, a.1, &b.x_c, b.depth_var),
+                            (Some(a), None) => Some(a),
+                            (None, Some(b)) => Some((b.x_c, b.depth_var)),
+                            (None, None) => None,
+                        };
+                        point = point.filter(|(x, var)| {
+                            let d = (x - centre).norm();
+                            d < MAX_DEPTH_M && var.sqrt() < MAX_REL_SIGMA * d
+                        });
+                    }
+                    j += 1;
+                }
+                let (p, var) = point.unwrap_or((Vector3::zeros(), f64::INFINITY));
+                n_pts += usize::from(var.is_finite());
+                self.next.cams[k].push(KfFeature {
+                    id: f.id,
+                    bearing: f.bearing_rig,
+                    point: p,
+                    var,
+                });
+            }
+            n += c.features.len();
+        }
+        self.next.timestamp_ns = timestamp_ns;
+        self.next.t_world_rig = self.last_pose;
+        self.next.cov = self.last_cov;
+        self.next.num_features = n;
+        self.next.num_points = n_pts;
+        std::mem::swap(&mut self.kf, &mut self.next);
+        self.stats.keyframes += 1;
+    }
+
+    /// Points of the current keyframe (for diagnostics and tests).
+    pub fn keyframe_points(&self) -> usize {
+        self.kf.num_points
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::eval::{ate, path_length};
+    use crate::pipeline::sources::PointFeatureScene;
+
+    fn run(
+        scene: &mut PointFeatureScene,
+        odo: &mut Odometry,
+        frames: usize,
+    ) -> (Vec<Isometry3<f64>>, Vec<Isometry3<f64>>, Vec<PoseEstimate>) {
+        let mut est = Vec::new();
+        let mut gt = Vec::new();
+        let mut out = Vec::new();
+        let mut cams = scene.new_buffers();
+        for n in 0..frames {
+            let (ts, t_gt) = scene.frame(n, &mut cams);
+            let p = odo.process(n as u64, ts, &cams);
+            est.push(p.t_world_rig);
+            gt.push(t_gt);
+            out.push(p);
+        }
+        (est, gt, out)
+    }
+
+    #[test]
+    fn curved_flight_matches_ground_truth() {
+        let rig = Rig::builtin_uav();
+        let opts = PipelineOptions::default();
+        let mut scene = PointFeatureScene::curved(&rig, 0.3, 7);
+        let mut odo = Odometry::new(&opts, &rig);
+        let (est, gt, out) = run(&mut scene, &mut odo, 240);
+        let a = ate(&est, &gt).unwrap();
+        let len = path_length(&gt);
+        eprintln!(
+            "curved: ATE {:.4} m over {:.2} m ({:.3} %), scale {:.4}, kfs {}, stats {:?}",
+            a.rmse_m,
+            len,
+            100.0 * a.rmse_m / len,
+            a.scale,
+            odo.stats().keyframes,
+            odo.stats()
+        );
+        assert!(len > 6.0, "{len}");
+        assert!(
+            100.0 * a.rmse_m / len < 0.5,
+            "ATE {} m over {len} m",
+            a.rmse_m
+        );
+        assert_eq!(odo.stats().resets, 0);
+        assert!(out
+            .iter()
+            .skip(1)
+            .all(|p| p.status.contains(PoseStatus::OK)));
+        assert!(out
+            .iter()
+            .all(|p| p.covariance.iter().all(|v| v.is_finite())));
+        assert!(odo.stats().keyframes > 5);
+    }
+
+    #[test]
+    fn scale_does_not_drift_on_a_straight_flight() {
+        let rig = Rig::builtin_uav();
+        let opts = PipelineOptions::default();
+        let mut scene = PointFeatureScene::straight(&rig, 0.3, 8);
+        let mut odo = Odometry::new(&opts, &rig);
+        let (est, gt, _) = run(&mut scene, &mut odo, 240);
+        // Speed (m per frame) in the first and last thirds, relative to GT.
+        let ratio = |a: usize, b: usize| {
+            let de = (est[b].translation.vector - est[a].translation.vector).norm();
+            let dg = (gt[b].translation.vector - gt[a].translation.vector).norm();
+            de / dg
+        };
+        let early = ratio(40, 100);
+        let late = ratio(170, 230);
+        eprintln!(
+            "straight: early {early:.4} late {late:.4}, stats {:?}",
+            odo.stats()
+        );
+        assert!(
+            (late / early - 1.0).abs() < 0.02,
+            "early {early} late {late}"
+        );
+    }
+
+    #[test]
+    fn no_features_fail_then_reset_without_panic() {
+        let rig = Rig::builtin_uav();
+        let mut opts = PipelineOptions::default();
+        opts.odometry.max_failures = 3;
+        let mut scene = PointFeatureScene::straight(&rig, 0.3, 9);
+        let mut odo = Odometry::new(&opts, &rig);
+        let mut cams = scene.new_buffers();
+        for n in 0..20 {
+            let (ts, _) = scene.frame(n, &mut cams);
+            let p = odo.process(n as u64, ts, &cams);
+            assert!(p.status.contains(PoseStatus::OK), "{n}: {:?}", p.status);
+        }
+        let before = odo.last_pose;
+        // Blackout: every camera empty.
+        for c in cams.iter_mut() {
+            c.features.clear();
+        }
+        let mut resets = Vec::new();
+        for n in 20..30 {
+            let p = odo.process(n, n * 33_333_333, &cams);
+            assert!(p.status.contains(PoseStatus::LOST));
+            assert_eq!(p.t_world_rig, before);
+            assert!(p.covariance.iter().all(|v| v.is_finite()));
+            resets.push(p.reset_counter);
+        }
+        // One reset, not one per lost frame set.
+        assert_eq!(resets.last(), Some(&1), "{resets:?}");
+        // Features return: a new trajectory starts at the held pose.
+        let (ts, _) = scene.frame(40, &mut cams);
+        let p = odo.process(40, ts, &cams);
+        assert!(p
+            .status
+            .contains(PoseStatus::OK | PoseStatus::SCALE_UNOBSERVED));
+        assert_eq!(p.t_world_rig, before);
+        assert_eq!(p.reset_counter, 1);
+        for n in 41..60 {
+            let (ts, _) = scene.frame(n, &mut cams);
+            let p = odo.process(n as u64, ts, &cams);
+            assert!(p.status.contains(PoseStatus::OK), "{n}: {:?}", p.status);
+        }
+    }
+
+    #[test]
+    fn a_missing_camera_degrades() {
+        let rig = Rig::builtin_uav();
+        let opts = PipelineOptions::default();
+        let mut scene = PointFeatureScene::straight(&rig, 0.3, 10);
+        let mut odo = Odometry::new(&opts, &rig);
+        let mut cams = scene.new_buffers();
+        for n in 0..30 {
+            let (ts, _) = scene.frame(n, &mut cams);
+            if n == 20 {
+                cams[1].clear();
+            }
+            let p = odo.process(n as u64, ts, &cams);
+            assert!(p.status.contains(PoseStatus::OK), "{n}: {:?}", p.status);
+            if n == 20 {
+                assert!(p.status.contains(PoseStatus::DEGRADED));
+                assert_eq!(p.cameras_used, 2);
+            } else if (1..20).contains(&n) {
+                assert_eq!(p.cameras_used, 3, "{n}");
+            }
+        }
+    }
+}

@@ -12,5 +12,6 @@ pub mod config;
 pub mod experiment;
 pub mod geometry;
 pub mod pipeline;
+pub mod service;
 pub mod sim;
 pub mod track;

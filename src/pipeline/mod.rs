@@ -64,8 +64,8 @@ pub use frontend::{CameraFeatures, CameraFrontend, TrackedBearing};
 pub use odometry::Odometry;
 pub use options::{OdometryConfig, PipelineOptions, ScaleMethod, ThreadsConfig, TrackerConfig};
 pub use runner::{
-    run_offline, LatencyMs, Mode, Pipeline, PipelineBuilder, ReplayReport, Stage, StageCounters,
-    TimedPose,
+    run_offline, LatencyMs, LiveCounters, Mode, Pipeline, PipelineBuilder, ReplayReport, Stage,
+    StageCounters, TimedPose,
 };
 pub use sources::{MemorySource, PointFeatureScene, RenderedSource, RotatingSky, VecSink};
 

@@ -201,7 +201,8 @@ impl OdometryConfig {
     }
 }
 
-/// `[threads]`: queues and per-stage budgets.
+/// `[threads]`: queues, per-stage budgets, CPU pinning and real-time
+/// priorities (applied by `crate::service::threads`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ThreadsConfig {
@@ -215,7 +216,32 @@ pub struct ThreadsConfig {
     pub estimation_budget_ms: f64,
     /// Same for publishing (all sinks together).
     pub publish_budget_ms: f64,
+    /// CPU of tracking worker `k`: `cpus_tracking[k % len]`; empty: any CPU.
+    pub cpus_tracking: Vec<u32>,
+    /// CPU of the capture/source (driver) thread; unset: any CPU.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu_source: Option<u32>,
+    /// CPU of the estimation thread; unset: any CPU.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu_estimation: Option<u32>,
+    /// CPU of the publish thread; unset: any CPU.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu_publish: Option<u32>,
+    /// SCHED_FIFO priority (1..=99) of the source thread; 0: normal scheduling.
+    pub rt_priority_source: u32,
+    /// Same for every tracking worker.
+    pub rt_priority_tracking: u32,
+    /// Same for the estimation thread.
+    pub rt_priority_estimation: u32,
+    /// Same for the publish thread.
+    pub rt_priority_publish: u32,
+    /// Lock the process's memory (`mlockall`): no page faults on the
+    /// real-time path. Needs `LimitMEMLOCK` (the systemd unit sets it).
+    pub lock_memory: bool,
 }
+
+/// Highest CPU number accepted in `[threads]` (the kernel's `CPU_SETSIZE`).
+pub const MAX_CPU: u32 = 1023;
 
 impl Default for ThreadsConfig {
     fn default() -> Self {
@@ -224,6 +250,15 @@ impl Default for ThreadsConfig {
             tracking_budget_ms: 20.0,
             estimation_budget_ms: 20.0,
             publish_budget_ms: 5.0,
+            cpus_tracking: Vec::new(),
+            cpu_source: None,
+            cpu_estimation: None,
+            cpu_publish: None,
+            rt_priority_source: 0,
+            rt_priority_tracking: 0,
+            rt_priority_estimation: 0,
+            rt_priority_publish: 0,
+            lock_memory: false,
         }
     }
 }
@@ -241,6 +276,34 @@ impl ThreadsConfig {
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return err(k, "expected a positive number of milliseconds");
+            }
+        }
+        if self.cpus_tracking.len() > crate::pipeline::MAX_CAMERAS {
+            return err("cpus_tracking", "expected at most one CPU per camera (8)");
+        }
+        if self.cpus_tracking.iter().any(|&c| c > MAX_CPU) {
+            return err("cpus_tracking", "expected CPU numbers in 0..=1023");
+        }
+        for (k, v) in [
+            ("cpu_source", self.cpu_source),
+            ("cpu_estimation", self.cpu_estimation),
+            ("cpu_publish", self.cpu_publish),
+        ] {
+            if v.is_some_and(|c| c > MAX_CPU) {
+                return err(k, "expected a CPU number in 0..=1023");
+            }
+        }
+        for (k, v) in [
+            ("rt_priority_source", self.rt_priority_source),
+            ("rt_priority_tracking", self.rt_priority_tracking),
+            ("rt_priority_estimation", self.rt_priority_estimation),
+            ("rt_priority_publish", self.rt_priority_publish),
+        ] {
+            if v > 99 {
+                return err(
+                    k,
+                    "expected a SCHED_FIFO priority in 1..=99, or 0 for normal",
+                );
             }
         }
         Ok(())
@@ -307,7 +370,8 @@ mod tests {
     fn tables_parse_and_reject_unknown_keys() {
         let t: Tables = toml::from_str(
             "[tracker]\nmax_features = 200\n[odometry]\nscale_method = \"ratio\"\n\
-             [threads]\nqueue_depth = 2\n",
+             [threads]\nqueue_depth = 2\ncpus_tracking = [0, 1]\ncpu_publish = 1\n\
+             rt_priority_estimation = 20\n",
         )
         .unwrap();
         assert_eq!(t.tracker.max_features, 200);
@@ -317,6 +381,11 @@ mod tests {
         );
         assert_eq!(t.odometry.scale_method, ScaleMethod::Ratio);
         assert_eq!(t.threads.queue_depth, 2);
+        assert_eq!(t.threads.cpus_tracking, [0, 1]);
+        assert_eq!(t.threads.cpu_publish, Some(1));
+        assert_eq!(t.threads.cpu_estimation, None);
+        assert_eq!(t.threads.rt_priority_estimation, 20);
+        assert!(toml::from_str::<Tables>("[threads]\ncpu_publish = -1\n").is_err());
         assert!(toml::from_str::<Tables>("[tracker]\nmax_featurez = 1\n").is_err());
         assert!(toml::from_str::<Tables>("[odometry]\nscale_method = \"magic\"\n").is_err());
     }
@@ -335,5 +404,14 @@ mod tests {
         let mut o = PipelineOptions::default();
         o.threads.queue_depth = 0;
         assert_eq!(o.validate().unwrap_err().0, "threads.queue_depth");
+        let mut o = PipelineOptions::default();
+        o.threads.rt_priority_publish = 100;
+        assert_eq!(o.validate().unwrap_err().0, "threads.rt_priority_publish");
+        let mut o = PipelineOptions::default();
+        o.threads.cpus_tracking = vec![0, 5000];
+        assert_eq!(o.validate().unwrap_err().0, "threads.cpus_tracking");
+        let mut o = PipelineOptions::default();
+        o.threads.cpu_estimation = Some(1024);
+        assert_eq!(o.validate().unwrap_err().0, "threads.cpu_estimation");
     }
 }

@@ -34,6 +34,18 @@
 //! from the frame set's timestamp to publication when a monotonic clock in
 //! the timestamps' time base is given ([`PipelineBuilder::monotonic_clock`]),
 //! else from the frame set's arrival from the source.
+//!
+//! # Hooks for a service (`crate::service`)
+//! - [`PipelineBuilder::on_thread_start`]: called first in every stage
+//!   thread (CPU pinning, real-time priority).
+//! - [`PipelineBuilder::on_pose`]: called by the publish thread after every
+//!   pose went to all sinks, with its latency as the report measures it
+//!   (health lines, the systemd watchdog).
+//! - [`Pipeline::live_counters`]: the drop and budget counters while a run
+//!   is going on.
+//!
+//! A late stage (over its budget, or displacing work) is also logged: one
+//! `tracing` warning per stage and second at most, with the stage's totals.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -193,7 +205,11 @@ pub struct PipelineBuilder {
     record: bool,
     clock_ns: Option<fn() -> u64>,
     hook: Option<Box<dyn Fn(Stage) + Send + Sync>>,
+    pose_hook: Option<Box<PoseHook>>,
 }
+
+/// See [`PipelineBuilder::on_pose`].
+type PoseHook = dyn FnMut(&PoseEstimate, f64) + Send;
 
 impl PipelineBuilder {
     pub fn new(rig: Rig, opts: PipelineOptions) -> Self {
@@ -205,6 +221,7 @@ impl PipelineBuilder {
             record: true,
             clock_ns: None,
             hook: None,
+            pose_hook: None,
         }
     }
 
@@ -212,6 +229,11 @@ impl PipelineBuilder {
     /// [`PipelineOptions::from_config`]).
     pub fn from_config(cfg: &Config, rig: &Rig) -> Self {
         Self::new(rig.clone(), PipelineOptions::from_config(cfg))
+    }
+
+    /// The options the pipeline will run with.
+    pub fn options(&self) -> &PipelineOptions {
+        &self.opts
     }
 
     pub fn mode(mut self, mode: Mode) -> Self {
@@ -246,6 +268,14 @@ impl PipelineBuilder {
         self
     }
 
+    /// Called by the publish thread after every pose went to all sinks, with
+    /// the pose's latency in milliseconds (as the report measures it). Keep
+    /// it short: it runs on the publish path.
+    pub fn on_pose(mut self, hook: impl FnMut(&PoseEstimate, f64) + Send + 'static) -> Self {
+        self.pose_hook = Some(Box::new(hook));
+        self
+    }
+
     pub fn build(self) -> Result<Pipeline, PipelineError> {
         self.opts
             .validate()
@@ -272,6 +302,7 @@ impl PipelineBuilder {
             frontends,
             odometry,
             stop: Arc::new(AtomicBool::new(false)),
+            counters: Arc::default(),
             b: self,
         })
     }
@@ -284,6 +315,7 @@ pub struct Pipeline {
     frontends: Vec<CameraFrontend>,
     odometry: Odometry,
     stop: Arc<AtomicBool>,
+    counters: Arc<Counters>,
 }
 
 /// Driver -> estimation: a frame set entered, or a camera's result.
@@ -334,9 +366,84 @@ struct Counters {
     over_estimation: AtomicU64,
     over_publish: AtomicU64,
     sink_errors: AtomicU64,
+    /// Time base of `warned_ms` (first warning of the pipeline).
+    epoch: std::sync::OnceLock<Instant>,
+    /// Per stage (tracking, estimation, publish): milliseconds after `epoch`
+    /// of the last warning, +1 (0: never warned).
+    warned_ms: [AtomicU64; 3],
+}
+
+/// A stage that was late, for [`Counters::warn_late`].
+#[derive(Debug, Clone, Copy)]
+enum Late {
+    Tracking,
+    Estimation,
+    Publish,
+}
+
+/// Live view of a running pipeline's counters ([`Pipeline::live_counters`]).
+#[derive(Clone)]
+pub struct LiveCounters(Arc<Counters>);
+
+impl LiveCounters {
+    /// The counters of the current (or last) run so far.
+    pub fn snapshot(&self) -> StageCounters {
+        self.0.snapshot()
+    }
+}
+
+impl std::fmt::Debug for LiveCounters {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.snapshot().fmt(f)
+    }
 }
 
 impl Counters {
+    fn reset(&self) {
+        for a in [
+            &self.dropped_tracking,
+            &self.dropped_estimation,
+            &self.dropped_publish,
+            &self.over_tracking,
+            &self.over_estimation,
+            &self.over_publish,
+            &self.sink_errors,
+        ] {
+            a.store(0, Ordering::Relaxed);
+        }
+    }
+
+    /// Logs a late stage (over budget, or work dropped): at most one warning
+    /// per stage and second, carrying the stage's totals so far.
+    fn warn_late(&self, stage: Late, busy: Option<Duration>, budget: Duration) {
+        let now_ms = self.epoch.get_or_init(Instant::now).elapsed().as_millis() as u64 + 1;
+        let last = &self.warned_ms[stage as usize];
+        let prev = last.load(Ordering::Relaxed);
+        if prev != 0 && now_ms < prev + 1000 {
+            return;
+        }
+        if last
+            .compare_exchange(prev, now_ms, Ordering::Relaxed, Ordering::Relaxed)
+            .is_err()
+        {
+            return;
+        }
+        let c = self.snapshot();
+        let (dropped, over_budget) = match stage {
+            Late::Tracking => (c.dropped_tracking, c.over_budget_tracking),
+            Late::Estimation => (c.dropped_estimation, c.over_budget_estimation),
+            Late::Publish => (c.dropped_publish, c.over_budget_publish),
+        };
+        tracing::warn!(
+            stage = ?stage,
+            busy_ms = busy.map(|b| b.as_secs_f64() * 1e3),
+            budget_ms = budget.as_secs_f64() * 1e3,
+            dropped,
+            over_budget,
+            "stage late: over its budget or displacing its oldest work (totals of this run)"
+        );
+    }
+
     fn snapshot(&self) -> StageCounters {
         let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
         StageCounters {
@@ -373,6 +480,18 @@ impl Pipeline {
         &self.b.opts
     }
 
+    /// Replaces the [`PipelineBuilder::on_pose`] hook (a hook that needs
+    /// [`Pipeline::live_counters`] is made after the build).
+    pub fn set_pose_hook(&mut self, hook: impl FnMut(&PoseEstimate, f64) + Send + 'static) {
+        self.b.pose_hook = Some(Box::new(hook));
+    }
+
+    /// The drop and budget counters, readable from another thread while
+    /// [`Pipeline::run`] goes on (reset at the start of every run).
+    pub fn live_counters(&self) -> LiveCounters {
+        LiveCounters(Arc::clone(&self.counters))
+    }
+
     /// Runs until the source ends, fails, or the stop flag is set.
     pub fn run<S: FrameSource>(
         &mut self,
@@ -405,10 +524,12 @@ impl Pipeline {
             .map(|f| f.max_features())
             .max()
             .unwrap_or(0);
-        let counters = Counters::default();
+        let counters: &Counters = &self.counters;
+        counters.reset();
         let record = self.b.record;
         let clock_ns = self.b.clock_ns;
         let hook = self.b.hook.as_deref();
+        let pose_hook = self.b.pose_hook.as_deref_mut();
         let stop = &*self.stop;
         let pace = self.b.pace;
 
@@ -447,7 +568,6 @@ impl Pipeline {
                 let pool = pool_rx[k].clone();
                 let tx = est_tx.clone();
                 let recycle = recycle_tx.clone();
-                let counters = &counters;
                 workers.push(scope.spawn(move || {
                     if let Some(h) = hook {
                         h(Stage::Tracking(k));
@@ -461,6 +581,7 @@ impl Pipeline {
                         let busy = started.elapsed();
                         if busy > budgets.0 {
                             counters.over_tracking.fetch_add(1, Ordering::Relaxed);
+                            counters.warn_late(Late::Tracking, Some(busy), budgets.0);
                         }
                         let _ = recycle.try_send((k, job.image));
                         let msg = ToEstimator::Tracked {
@@ -481,7 +602,7 @@ impl Pipeline {
             let pool_tx_e = pool_tx;
             let sink_tx_e = sink_tx;
             let sink_rx_drop = sink_rx.clone();
-            let counters_e = &counters;
+            let counters_e = counters;
             let estimation = scope.spawn(move || {
                 if let Some(h) = hook {
                     h(Stage::Estimation);
@@ -490,7 +611,7 @@ impl Pipeline {
                     odometry,
                     n_cams,
                     realtime,
-                    budgets.1,
+                    budgets,
                     &est_rx_e,
                     &pool_tx_e,
                     &sink_tx_e,
@@ -501,7 +622,7 @@ impl Pipeline {
             });
 
             // Sink.
-            let counters_s = &counters;
+            let counters_s = counters;
             let sink_rx_s = sink_rx;
             let sink = scope.spawn(move || {
                 if let Some(h) = hook {
@@ -509,6 +630,7 @@ impl Pipeline {
                 }
                 sink_loop(
                     sinks, &sink_rx_s, realtime, record, clock_ns, budgets.2, counters_s, stop,
+                    pose_hook,
                 )
             });
 
@@ -569,6 +691,7 @@ impl Pipeline {
                                 // Displace the waiting (oldest) image.
                                 if let Ok(old) = job_rx[k].try_recv() {
                                     counters.dropped_tracking.fetch_add(1, Ordering::Relaxed);
+                                    counters.warn_late(Late::Tracking, None, budgets.0);
                                     source.recycle(k, old.image);
                                 }
                                 if let Err(e) = job_tx[k].try_send(job) {
@@ -662,7 +785,7 @@ fn estimation_loop(
     odometry: &mut Odometry,
     n_cams: usize,
     realtime: bool,
-    budget: Duration,
+    budgets: (Duration, Duration, Duration),
     rx: &Receiver<ToEstimator>,
     pool_tx: &[Sender<CameraFeatures>],
     sink_tx: &Sender<ToSink>,
@@ -766,6 +889,7 @@ fn estimation_loop(
             if skip || stop.load(Ordering::Relaxed) {
                 if skip && p.tracked {
                     counters.dropped_estimation.fetch_add(1, Ordering::Relaxed);
+                    counters.warn_late(Late::Estimation, None, budgets.1);
                 }
                 give_back(&mut p);
                 free.push(p);
@@ -774,8 +898,9 @@ fn estimation_loop(
             let t0 = Instant::now();
             let pose = odometry.process(p.sequence, p.timestamp_ns, &p.cams);
             let busy = t0.elapsed();
-            if busy > budget {
+            if busy > budgets.1 {
                 counters.over_estimation.fetch_add(1, Ordering::Relaxed);
+                counters.warn_late(Late::Estimation, Some(busy), budgets.1);
             }
             let msg = ToSink {
                 pose,
@@ -790,6 +915,7 @@ fn estimation_loop(
                     Err(TrySendError::Full(msg)) => {
                         if sink_rx.try_recv().is_ok() {
                             counters.dropped_publish.fetch_add(1, Ordering::Relaxed);
+                            counters.warn_late(Late::Publish, None, budgets.2);
                         }
                         sink_tx.send(msg).is_ok()
                     }
@@ -818,6 +944,7 @@ fn sink_loop(
     budget: Duration,
     counters: &Counters,
     stop: &AtomicBool,
+    mut pose_hook: Option<&mut PoseHook>,
 ) -> SinkOutcome {
     let mut out = SinkOutcome {
         published: 0,
@@ -842,6 +969,7 @@ fn sink_loop(
         let done = Instant::now();
         if done - t0 > budget {
             counters.over_publish.fetch_add(1, Ordering::Relaxed);
+            counters.warn_late(Late::Publish, Some(done - t0), budget);
         }
         if failed && !realtime {
             stop.store(true, Ordering::Relaxed);
@@ -860,6 +988,9 @@ fn sink_loop(
         } else {
             out.latencies_ms[ring % MAX_LATENCY_SAMPLES] = latency_ms;
             ring += 1;
+        }
+        if let Some(h) = pose_hook.as_deref_mut() {
+            h(&m.pose, latency_ms);
         }
         out.published += 1;
         out.resets = out.resets.max(m.pose.reset_counter);

@@ -31,7 +31,9 @@
 //! 3. **Elimination.** Columns ordered as
 //!    `x^3, y^3, x^2y, xy^2, x^2z, x^2, y^2z, y^2, xyz, xy |`
 //!    `xz^2, xz, x, yz^2, yz, y, z^3, z^2, z, 1`; Gauss-Jordan with partial
-//!    pivoting gives `[I | C]`, i.e. row `i` reads `m_i + sum_j C_ij n_j = 0`
+//!    pivoting (each step touching only the columns right of its pivot, with
+//!    compile-time widths) gives `[I | C]`, i.e. row `i` reads
+//!    `m_i + sum_j C_ij n_j = 0`
 //!    (`n_j` the ten monomials right of the bar). The differences
 //!    `<k> = <4> - z <5>` (rows `x^2z`, `x^2`), `<l> = <6> - z <7>`
 //!    (`y^2z`, `y^2`) and `<m> = <8> - z <9>` (`xyz`, `xy`) cancel the leading
@@ -50,10 +52,13 @@
 //!    null vectors) first removes that. The real roots of `det B` are isolated
 //!    by bisection on Sturm sequence sign counts (`p_0 = p`, `p_1 = p'`,
 //!    `p_{k+1} = -rem(p_{k-1}, p_k)`, from Fujiwara's root bound), then
-//!    polished by Newton's method safeguarded by the bracket. The code is
-//!    latency-bound here, so polynomials are evaluated as
-//!    `E(x^2) + x O(x^2)` (two short Horner chains in SIMD lanes) and all
-//!    brackets are polished in lockstep.
+//!    polished by Newton's method safeguarded by the bracket. In the generic
+//!    case every quotient is linear, so only the recurrence
+//!    `p_{k-1} = (q_k z + r_k) p_k - l_k p_{k+1}` is stored and the whole
+//!    sequence is evaluated bottom-up from it (about 50 flops per point
+//!    instead of 66 multiply-adds). Newton's iterations are latency-bound,
+//!    so `p` is evaluated as `E(x^2) + x O(x^2)` (two short Horner chains in
+//!    SIMD lanes) and all brackets are polished in lockstep.
 //! 5. **Back-substitution.** For each root, `[x y 1] ~ v`, the largest cross
 //!    product of two rows of `B(z)`, and `E = v_0 X + v_1 Y + v_2 (z Z + W)`
 //!    (homogeneous, so no division by `v_2`). The rare roots whose `E` still
@@ -67,8 +72,14 @@
 //!
 //! On noise-free random scenes (points all around the sphere) the best
 //! solution is exact to ~1e-12 degree in the median, and within 1e-6 degree
-//! in 99.9% of problems (99.88-99.95% over three seeds of 10,000; the rest
+//! in 99.9% of problems (99.92-99.95% over six seeds of 10,000; the rest
 //! are ill-conditioned configurations, errors up to ~1e-5 degree).
+//!
+//! Cost (`benches/relpose_5pt.rs` problems, x86-64 baseline SSE2): about
+//! 25k instructions per `essential_5pt` call (Valgrind instruction counts):
+//! constraint matrix ~5.4k, elimination ~3.5k, Sturm construction and root
+//! isolation ~3k, Newton polishing ~3k, null space ~2.4k, back-substitution
+//! ~3.4k (about 5 real roots per problem).
 // Index arithmetic mirrors the equations; `!(a > b)` deliberately rejects NaN.
 #![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
 
@@ -88,7 +99,30 @@ type Quad = [f64; 10];
 /// The ten cubic constraints: `m[constraint][c / 2][c % 2]` is the
 /// coefficient of cubic monomial `c` (elimination order, module doc step 3);
 /// columns are stored in pairs so that row operations vectorise.
-type Constraints = [[[f64; 2]; 10]; 10];
+/// 16-byte aligned so that each column pair is one aligned SIMD load.
+#[derive(Clone, Copy)]
+#[repr(C, align(16))]
+struct Constraints([[[f64; 2]; 10]; 10]);
+
+/// A 16-byte aligned value (aligned SIMD memory operands).
+#[derive(Clone, Copy)]
+#[repr(C, align(16))]
+struct Aligned<T>(T);
+
+impl std::ops::Deref for Constraints {
+    type Target = [[[f64; 2]; 10]; 10];
+    #[inline(always)]
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Constraints {
+    #[inline(always)]
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
 
 #[cfg(test)]
 /// Exponents `(x, y, z)` of the linear monomials.
@@ -594,29 +628,56 @@ fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
         }
     }
     // Every row is sum_k quad_k * lin_k: row 3i + j of Q E has Q_ik and
-    // E_kj, row 9 (det) has cof_0k and E_0k. Rows are computed in pairs.
-    let quad = |r: usize, k: usize| if r < 9 { &q[r / 3][k] } else { &minors[k] };
-    let lin = |r: usize, k: usize| if r < 9 { &e[k][r % 3] } else { &e[0][k] };
-    let mut m = [[[0.0; 2]; 10]; 10];
-    for p in 0..5 {
-        let (r0, r1) = (2 * p, 2 * p + 1);
-        let mut acc = [[0.0; 2]; 20];
-        for k in 0..3 {
-            let (qa, qb) = (quad(r0, k), quad(r1, k));
-            let (la, lb) = (lin(r0, k), lin(r1, k));
-            let a: Pair<10> = std::array::from_fn(|n| [qa[n], qb[n]]);
-            let b: Pair<4> = std::array::from_fn(|n| [la[n], lb[n]]);
-            let prod = mul_quad_lin2(&a, &b);
-            for c in 0..20 {
-                acc[c] = [acc[c][0] + prod[c][0], acc[c][1] + prod[c][1]];
-            }
-        }
+    // E_kj, row 9 (det) has cof_0k and E_0k. Rows are computed in pairs, each
+    // pair a separate instance (all indices compile-time constants).
+    let mut m = Constraints([[[0.0; 2]; 10]; 10]);
+    row_pair::<0>(&q, &minors, &e, &mut m);
+    row_pair::<1>(&q, &minors, &e, &mut m);
+    row_pair::<2>(&q, &minors, &e, &mut m);
+    row_pair::<3>(&q, &minors, &e, &mut m);
+    row_pair::<4>(&q, &minors, &e, &mut m);
+    m
+}
+
+/// Term `k` of rows `2P`, `2P + 1`: `(quad_k * lin_k)` of both rows.
+#[inline(always)]
+fn quad_lin_term<const P: usize>(
+    q: &[[Quad; 3]; 3],
+    minors: &[Quad; 3],
+    e: &[[Lin; 3]; 3],
+    k: usize,
+) -> Pair<20> {
+    let (r0, r1) = (2 * P, 2 * P + 1);
+    let quad = |r: usize| if r < 9 { &q[r / 3][k] } else { &minors[k] };
+    let lin = |r: usize| if r < 9 { &e[k][r % 3] } else { &e[0][k] };
+    let (qa, qb) = (quad(r0), quad(r1));
+    let (la, lb) = (lin(r0), lin(r1));
+    let a: Aligned<Pair<10>> = Aligned(std::array::from_fn(|n| [qa[n], qb[n]]));
+    let b: Aligned<Pair<4>> = Aligned(std::array::from_fn(|n| [la[n], lb[n]]));
+    mul_quad_lin2(&a.0, &b.0)
+}
+
+/// Rows `2P` and `2P + 1` of the constraint matrix.
+#[inline(always)]
+fn row_pair<const P: usize>(
+    q: &[[Quad; 3]; 3],
+    minors: &[Quad; 3],
+    e: &[[Lin; 3]; 3],
+    m: &mut Constraints,
+) {
+    let (r0, r1) = (2 * P, 2 * P + 1);
+    let term = |k: usize| quad_lin_term::<P>(q, minors, e, k);
+    let mut acc = term(0);
+    for k in 1..3 {
+        let prod = term(k);
         for c in 0..20 {
-            m[r0][c / 2][c % 2] = acc[c][0];
-            m[r1][c / 2][c % 2] = acc[c][1];
+            acc[c] = [acc[c][0] + prod[c][0], acc[c][1] + prod[c][1]];
         }
     }
-    m
+    for c in 0..20 {
+        m[r0][c / 2][c % 2] = acc[c][0];
+        m[r1][c / 2][c % 2] = acc[c][1];
+    }
 }
 
 /// Gauss-Jordan with partial pivoting of the left 10x10 block to the
@@ -626,45 +687,28 @@ fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
 /// column `k` among the rows not yet used as pivots, and row `order[k]`
 /// plays the role of row `k` of `[I | C]`. Only the rows that end up as rows
 /// 4..9 of `C` are fully reduced; the pivots of steps 0..3 are reduced
-/// forward only (they are needed just as pivots). Row operations run over
-/// the full width (fixed length, vectorised): entries left of column `k`
-/// are never read again. `None` when the block is (numerically) singular.
+/// forward only (they are needed just as pivots). Step `k` updates only the
+/// column pairs right of column `k` (entries left of it are never read
+/// again), with compile-time widths. (Gauss-Jordan rather than LU with
+/// back-substitution: the same flops here, and measurably more accurate on
+/// the ill-conditioned tail.) `None` when the block is (numerically)
+/// singular.
 fn eliminate(m: &mut Constraints) -> Option<[[f64; 10]; 6]> {
     let mut order = [0; 10];
     let mut used = [false; 10];
     let mut frozen = [false; 10];
-    for k in 0..10 {
-        let (kp, kl) = (k / 2, k % 2);
-        let mut p = 10;
-        let mut best = PIVOT_TOL;
-        for r in 0..10 {
-            let v = m[r][kp][kl].abs();
-            if !used[r] && v > best {
-                best = v;
-                p = r;
-            }
-        }
-        if p == 10 {
-            return None; // singular (or NaN)
-        }
-        used[p] = true;
-        frozen[p] = k < 4;
-        order[k] = p;
-        let inv = 1.0 / m[p][kp][kl];
-        let mut pivot = m[p];
-        for pair in pivot.iter_mut() {
-            *pair = [pair[0] * inv, pair[1] * inv];
-        }
-        m[p] = pivot;
-        for (r, row) in m.iter_mut().enumerate() {
-            if r == p || frozen[r] {
-                continue;
-            }
-            let f = row[kp][kl];
-            for i in 0..10 {
-                row[i] = [row[i][0] - f * pivot[i][0], row[i][1] - f * pivot[i][1]];
-            }
-        }
+    let ok = gj_step::<0>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<1>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<2>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<3>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<4>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<5>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<6>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<7>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<8>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<9>(m, &mut used, &mut frozen, &mut order);
+    if !ok {
+        return None;
     }
     let mut c = [[0.0; 10]; 6];
     for (r, out) in c.iter_mut().enumerate() {
@@ -674,6 +718,52 @@ fn eliminate(m: &mut Constraints) -> Option<[[f64; 10]; 6]> {
         }
     }
     Some(c)
+}
+
+/// Step `K` of [`eliminate`]: pick the pivot row, normalise it, subtract it
+/// from the other rows that are not frozen. `false` when no pivot exceeds
+/// [`PIVOT_TOL`].
+#[inline(always)]
+fn gj_step<const K: usize>(
+    m: &mut Constraints,
+    used: &mut [bool; 10],
+    frozen: &mut [bool; 10],
+    order: &mut [usize; 10],
+) -> bool {
+    let (kp, kl) = (K / 2, K % 2);
+    // First column pair still read after this step.
+    let start = K.div_ceil(2);
+    let mut p = 10;
+    let mut best = PIVOT_TOL;
+    for r in 0..10 {
+        let v = m[r][kp][kl].abs();
+        if !used[r] && v > best {
+            best = v;
+            p = r;
+        }
+    }
+    if p == 10 {
+        return false; // singular (or NaN)
+    }
+    used[p] = true;
+    frozen[p] = K < 4;
+    order[K] = p;
+    let inv = 1.0 / m[p][kp][kl];
+    let mut pivot = m[p];
+    for pair in pivot[start..].iter_mut() {
+        *pair = [pair[0] * inv, pair[1] * inv];
+    }
+    m[p] = pivot;
+    for (r, row) in m.iter_mut().enumerate() {
+        if r == p || frozen[r] {
+            continue;
+        }
+        let f = row[kp][kl];
+        for i in start..10 {
+            row[i] = [row[i][0] - f * pivot[i][0], row[i][1] - f * pivot[i][1]];
+        }
+    }
+    true
 }
 
 /// A row `(p_x, p_y, p_1)` of `B(z)`, coefficients ascending in `z`.
@@ -847,65 +937,79 @@ trait SturmSequence {
 struct Sturm10 {
     /// `p_0`, zero-padded.
     p0: [f64; 11],
-    /// `split[k][j] = [p_k[2j], p_k[2j + 1]]`: `p_k(x) = E_k(x^2) + x O_k(x^2)`
-    /// with both halves evaluated together (two SIMD lanes, chains of at most
-    /// six steps instead of eleven).
-    split: [[[f64; 2]; 6]; 11],
+    /// `rec[k] = [q1, q0, l]` with `p_{k-1} = (q1 z + q0) p_k - l p_{k+1}`
+    /// (`k = 1..9`, the division that produced `p_{k+1}`); index 0 unused.
+    rec: [[f64; 3]; 10],
+    /// `p_9 = c_0 + c_1 z` and `p_10 = d` (constants).
+    p9: [f64; 2],
+    p10: f64,
 }
 
 impl Sturm10 {
     /// `None` when a remainder loses more than one degree (then use
     /// [`SturmGeneric`]).
     fn new(p: &[f64; 11]) -> Option<Self> {
-        let mut s = [[0.0; 11]; 12];
         let inv = 1.0 / p[10].abs();
-        for i in 0..11 {
-            s[0][i] = p[i] * inv;
-        }
-        for i in 1..11 {
-            s[1][i - 1] = s[0][i] * (i as f64 / 10.0);
-        }
-        for k in 1..10 {
-            let d = 10 - k; // degree of s[k]
-            let (a, b) = (&s[k - 1], &s[k]);
-            // Leading coefficients are +-1, so dividing by b[d] is
-            // multiplying by it.
-            let lb = b[d];
-            let q1 = a[d + 1] * lb;
-            let q0 = (a[d] - q1 * b[d - 1]) * lb;
-            let mut r = [0.0; 11];
-            r[0] = a[0] - q0 * b[0];
-            for i in 1..11 {
-                r[i] = a[i] - q1 * b[i - 1] - q0 * b[i];
+        let p0: [f64; 11] = std::array::from_fn(|i| p[i] * inv);
+        let p1: [f64; 11] = std::array::from_fn(|i| {
+            if i < 10 {
+                p0[i + 1] * ((i + 1) as f64 / 10.0)
+            } else {
+                0.0
             }
-            for v in r[d..].iter_mut() {
-                *v = 0.0; // cancelled exactly by construction
-            }
-            let lead = r[d - 1].abs();
-            if !(lead > STURM_ZERO_TOL * r_max(&r) && lead.is_finite()) {
-                return None;
-            }
-            let inv = -1.0 / lead;
-            for i in 0..11 {
-                s[k + 1][i] = r[i] * inv;
-            }
-        }
-        // Even/odd coefficient pairs of every member.
-        let split = std::array::from_fn(|k| {
-            std::array::from_fn(|j| [s[k][2 * j], if j < 5 { s[k][2 * j + 1] } else { 0.0 }])
         });
-        Some(Self { p0: s[0], split })
+        // Only the recurrence coefficients and the last two members are
+        // kept; each division has compile-time lengths.
+        let mut rec = [[0.0; 3]; 10];
+        let (a, b) = (p0, p1);
+        let (a, b) = (b, sturm_division::<9>(&a, &b, &mut rec[1])?);
+        let (a, b) = (b, sturm_division::<8>(&a, &b, &mut rec[2])?);
+        let (a, b) = (b, sturm_division::<7>(&a, &b, &mut rec[3])?);
+        let (a, b) = (b, sturm_division::<6>(&a, &b, &mut rec[4])?);
+        let (a, b) = (b, sturm_division::<5>(&a, &b, &mut rec[5])?);
+        let (a, b) = (b, sturm_division::<4>(&a, &b, &mut rec[6])?);
+        let (a, b) = (b, sturm_division::<3>(&a, &b, &mut rec[7])?);
+        let (a, b) = (b, sturm_division::<2>(&a, &b, &mut rec[8])?);
+        let (p9, p10) = (b, sturm_division::<1>(&a, &b, &mut rec[9])?);
+        Some(Self {
+            p0,
+            rec,
+            p9: [p9[0], p9[1]],
+            p10: p10[0],
+        })
     }
 }
 
-/// `E(y) + x O(y)` from the first `N` even/odd coefficient pairs.
+/// One division of the Sturm sequence: `a` of degree `D + 1` and `b` of
+/// degree `D` (leading coefficients +-1, so dividing by `b[D]` is
+/// multiplying by it), `r = a - (q1 z + q0) b` of degree `D - 1`
+/// (`r[D]`, `r[D + 1]` cancel by construction). Returns `-r / |lead(r)|`
+/// and stores `[q1, q0, |lead(r)|]`, so that
+/// `a = (q1 z + q0) b - |lead(r)| p_next`. `None` when `r` loses a degree.
 #[inline(always)]
-fn split_eval<const N: usize>(c: &[[f64; 2]; 6], x: f64, y: f64) -> f64 {
-    let mut v = [0.0; 2];
-    for i in (0..N).rev() {
-        v = [v[0] * y + c[i][0], v[1] * y + c[i][1]];
+fn sturm_division<const D: usize>(
+    a: &[f64; 11],
+    b: &[f64; 11],
+    rec: &mut [f64; 3],
+) -> Option<[f64; 11]> {
+    let lb = b[D];
+    let q1 = a[D + 1] * lb;
+    let q0 = (a[D] - q1 * b[D - 1]) * lb;
+    let mut r = [0.0; 11];
+    r[0] = a[0] - q0 * b[0];
+    for i in 1..D {
+        r[i] = a[i] - q1 * b[i - 1] - q0 * b[i];
     }
-    v[0] + x * v[1]
+    let lead = r[D - 1].abs();
+    if !(lead > STURM_ZERO_TOL * r_max(&r[..D]) && lead.is_finite()) {
+        return None;
+    }
+    let inv = -1.0 / lead;
+    for v in r[..D].iter_mut() {
+        *v *= inv;
+    }
+    *rec = [q1, q0, lead];
+    Some(r)
 }
 
 impl SturmSequence for Sturm10 {
@@ -918,21 +1022,16 @@ impl SturmSequence for Sturm10 {
     }
 
     fn sign_changes(&self, x: f64) -> i32 {
-        let (p, y) = (&self.split, x * x);
-        // p_k has degree 10 - k: (12 - k) / 2 coefficient pairs.
-        count_sign_changes(&[
-            split_eval::<6>(&p[0], x, y),
-            split_eval::<5>(&p[1], x, y),
-            split_eval::<5>(&p[2], x, y),
-            split_eval::<4>(&p[3], x, y),
-            split_eval::<4>(&p[4], x, y),
-            split_eval::<3>(&p[5], x, y),
-            split_eval::<3>(&p[6], x, y),
-            split_eval::<2>(&p[7], x, y),
-            split_eval::<2>(&p[8], x, y),
-            split_eval::<1>(&p[9], x, y),
-            split_eval::<1>(&p[10], x, y),
-        ])
+        // The sequence from the bottom up by its three-term recurrence
+        // (about 50 flops instead of 66 multiply-adds of direct evaluation).
+        let mut v = [0.0; 11];
+        v[10] = self.p10;
+        v[9] = self.p9[0] + self.p9[1] * x;
+        for k in (1..10).rev() {
+            let [q1, q0, l] = self.rec[k];
+            v[k - 1] = (q1 * x + q0) * v[k] - l * v[k + 1];
+        }
+        count_sign_changes(&v)
     }
 }
 
@@ -1423,6 +1522,63 @@ mod tests {
     }
 
     #[test]
+    fn sturm_recurrence_counts_real_roots_in_intervals() {
+        // Random degree-10 polynomials with 0..10 real roots (the rest in
+        // complex pairs): the recurrence-evaluated sign counts must give the
+        // number of real roots in every interval (a, b].
+        let mut rng = ChaCha8Rng::seed_from_u64(16);
+        let mut tested = 0;
+        for trial in 0..200 {
+            let n_real = 2 * (trial % 6);
+            let mut p = [0.0; 11];
+            p[0] = rng.gen_range(0.5..2.0);
+            let mut deg = 0;
+            let mut real = Vec::new();
+            let mul = |p: &mut [f64; 11], r: &[f64], deg: &mut usize| {
+                let mut out = [0.0; 11];
+                for i in 0..=*deg {
+                    for (j, c) in r.iter().enumerate() {
+                        out[i + j] += p[i] * c;
+                    }
+                }
+                *deg += r.len() - 1;
+                *p = out;
+            };
+            for _ in 0..n_real {
+                let r = rng.gen_range(-5.0..5.0);
+                real.push(r);
+                mul(&mut p, &[-r, 1.0], &mut deg);
+            }
+            while deg < 10 {
+                // (z - u)^2 + v^2 with v > 0.
+                let (u, v) = (rng.gen_range(-5.0..5.0), rng.gen_range(0.1..3.0));
+                mul(&mut p, &[u * u + v * v, -2.0 * u, 1.0], &mut deg);
+            }
+            let Some(sturm) = Sturm10::new(&p) else {
+                continue; // degree drop: the generic sequence handles it
+            };
+            tested += 1;
+            for _ in 0..10 {
+                let (a, b) = (rng.gen_range(-6.0..6.0), rng.gen_range(-6.0..6.0));
+                let (a, b) = if a < b { (a, b) } else { (b, a) };
+                let want = real.iter().filter(|&&r| r > a && r <= b).count() as i32;
+                let got = sturm.sign_changes(a) - sturm.sign_changes(b);
+                // Roots closer than 1e-9 to an end may go either way.
+                if real
+                    .iter()
+                    .all(|r| (r - a).abs() > 1e-9 && (r - b).abs() > 1e-9)
+                {
+                    assert_eq!(got, want, "trial {trial}: ({a}, {b}], roots {real:?}");
+                }
+            }
+        }
+        assert!(
+            tested > 150,
+            "generic Sturm sequence in {tested} of 200 trials"
+        );
+    }
+
+    #[test]
     fn real_roots_of_known_polynomials() {
         // (z - 1)(z + 2)(z - 0.5)(z - 3)(z + 7)(z^2 + 1)(z - 10)(z + 0.1)(z - 0.1001)
         let real = [1.0, -2.0, 0.5, 3.0, -7.0, 10.0, -0.1, 0.1001];
@@ -1550,7 +1706,7 @@ mod tests {
             quantile(&mut e_err, 0.5),
             quantile(&mut e_err, 1.0),
         );
-        assert!(rate >= 0.99, "success rate {rate}");
+        assert!(rate >= 0.999, "success rate {rate}");
         assert!(quantile(&mut rot_err, 0.5) < 1e-9);
         assert!(backward > trials * 4, "backward bearings exercised");
     }

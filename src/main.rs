@@ -103,8 +103,19 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             };
             let b = spherevo::bench::estimator(&cfg, problems.max(1), seed)?;
             println!("{}", b.to_table());
+            let fe = spherevo::bench::frontend(seed, spherevo::bench::PAIRS, spherevo::bench::REPS)?;
+            println!("{}", fe.to_table());
+            let fs = spherevo::bench::frame_set(&cfg, seed, 300, 3)?;
+            println!("{}", fs.to_table());
             if json {
-                println!("{}", serde_json::json!({ "estimator": b.to_json() }));
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "estimator": b.to_json(),
+                        "frontend": fe.to_json(),
+                        "frame_set_ms": fs.frame_set_ms.median,
+                    })
+                );
             }
             Ok(())
         }

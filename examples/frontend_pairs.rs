@@ -49,7 +49,8 @@ fn run() -> Result<(), String> {
     let mut csv = String::from("camera,frame_a,frame_b,x,y,x_gt,y_gt\n");
     for pair in &pairs {
         let (w, h) = (pair.image_a.width(), pair.image_a.height());
-        let mut det = CornerDetector::new(w, h, bench_corner_options()).map_err(|e| e.to_string())?;
+        let mut det =
+            CornerDetector::new(w, h, bench_corner_options()).map_err(|e| e.to_string())?;
         let pts: Vec<[f32; 2]> = det
             .detect(pair.image_a.view(), &[], usize::MAX)
             .map_err(|e| e.to_string())?

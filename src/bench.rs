@@ -259,7 +259,11 @@ pub fn flight_pairs(seed: u64, pairs: usize) -> (Renderer, Vec<FlightPair>) {
 }
 
 /// Ground truth of `pts` (pixels of `pair.image_a`) in `pair.image_b`.
-pub fn ground_truth(renderer: &Renderer, pair: &FlightPair, pts: &[[f32; 2]]) -> Vec<Option<[f64; 2]>> {
+pub fn ground_truth(
+    renderer: &Renderer,
+    pair: &FlightPair,
+    pts: &[[f32; 2]],
+) -> Vec<Option<[f64; 2]>> {
     pts.iter()
         .map(|p| {
             let px = Vector2::new(f64::from(p[0]), f64::from(p[1]));
@@ -361,7 +365,9 @@ impl FrontendBench {
 /// `seed`, `reps` times each (module doc).
 pub fn frontend(seed: u64, pairs: usize, reps: usize) -> Result<FrontendBench, String> {
     let (renderer, pairs) = flight_pairs(seed, pairs);
-    let first = pairs.first().ok_or("the built-in flight rendered no images")?;
+    let first = pairs
+        .first()
+        .ok_or("the built-in flight rendered no images")?;
     let (w, h) = (first.image_a.width(), first.image_a.height());
     let copts = bench_corner_options();
     let kopts = bench_klt_options();
@@ -392,7 +398,9 @@ pub fn frontend(seed: u64, pairs: usize, reps: usize) -> Result<FrontendBench, S
         prev.build(pair.image_a.view()).map_err(err)?;
         for _ in 0..reps.max(1) {
             let t0 = Instant::now();
-            let n = det.detect(pair.image_a.view(), &[], copts.max_corners).map(|c| c.len());
+            let n = det
+                .detect(pair.image_a.view(), &[], copts.max_corners)
+                .map(|c| c.len());
             corners_ms.push(ms_since(t0));
             std::hint::black_box(n.map_err(err)?);
             let t0 = Instant::now();

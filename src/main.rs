@@ -103,7 +103,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             };
             let b = spherevo::bench::estimator(&cfg, problems.max(1), seed)?;
             println!("{}", b.to_table());
-            let fe = spherevo::bench::frontend(seed, spherevo::bench::PAIRS, spherevo::bench::REPS)?;
+            let fe =
+                spherevo::bench::frontend(seed, spherevo::bench::PAIRS, spherevo::bench::REPS)?;
             println!("{}", fe.to_table());
             let fs = spherevo::bench::frame_set(&cfg, seed, 300, 3)?;
             println!("{}", fs.to_table());

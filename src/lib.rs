@@ -13,5 +13,6 @@ pub mod config;
 pub mod experiment;
 pub mod geometry;
 pub mod pipeline;
+pub mod publish;
 pub mod sim;
 pub mod track;

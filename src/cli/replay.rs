@@ -8,6 +8,9 @@
 //! tracker, odometry, threads); its `[[cameras]]` blocks are only compared
 //! with the source's rig (a mismatch is a warning).
 //!
+//! `--ipc` and `--mavlink URL` add the publishers of [`crate::publish`]
+//! (the same ones the daemon uses) as pose sinks.
+//!
 //! Output: a short human summary (ATE, path length, rate, resets, drops,
 //! latency), `--tum`/`--tum-gt` trajectories, `--plot` a top and side view of
 //! both trajectories (SVG), and with `--json` DESIGN.md's replay object as
@@ -58,6 +61,15 @@ pub struct ReplayArgs {
     /// Frame sets of the built-in flight.
     #[arg(long, default_value_t = BUILTIN_FRAMES as u64)]
     pub frames: u64,
+    /// Publishes every pose over MAVLink: `serial:/dev/ttyS1:921600`,
+    /// `udpout:127.0.0.1:14550`, `udpin:0.0.0.0:14550` (overrides
+    /// `[publish.mavlink] url`).
+    #[arg(long, value_name = "URL")]
+    pub mavlink: Option<String>,
+    /// Publishes every pose on the iceoryx2 service `spherevo/pose`
+    /// (`[publish.ipc]`).
+    #[arg(long)]
+    pub ipc: bool,
 }
 
 /// A pose sink that advances the progress bar.
@@ -178,11 +190,15 @@ fn run_source(
         ),
         None => None,
     };
+    let mut publishers = crate::publish::sinks(&cfg.publish, args.mavlink.as_deref(), args.ipc)?;
     let bar = progress_bar(frames_hint, "replay");
     let mut progress = ProgressSink(bar.clone());
     let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut progress];
     if let Some(t) = tum.as_mut() {
         sinks.push(t);
+    }
+    for p in publishers.iter_mut() {
+        sinks.push(p.as_mut());
     }
     let result = pipeline.run(source, &mut sinks);
     bar.finish_and_clear();

@@ -186,6 +186,8 @@ pub struct Config {
     pub odometry: crate::pipeline::OdometryConfig,
     #[serde(default)]
     pub threads: crate::pipeline::ThreadsConfig,
+    #[serde(default)]
+    pub publish: crate::publish::PublishConfig,
 }
 
 /// Parses TOML text into `T`, reporting the key path of any error.
@@ -255,6 +257,7 @@ impl Config {
             tracker: Default::default(),
             odometry: Default::default(),
             threads: Default::default(),
+            publish: Default::default(),
         }
     }
 
@@ -293,6 +296,13 @@ impl Config {
                 "expected a positive length in metres",
             ));
         }
+        self.publish
+            .validate()
+            .map_err(|(key, message)| ConfigError {
+                file: file.to_path_buf(),
+                key,
+                message,
+            })?;
         crate::pipeline::PipelineOptions::from_config(self)
             .validate()
             .map_err(|(key, message)| ConfigError {
@@ -498,6 +508,7 @@ mod tests {
         assert_eq!(cfg.tracker, crate::pipeline::TrackerConfig::default());
         assert_eq!(cfg.odometry, crate::pipeline::OdometryConfig::default());
         assert_eq!(cfg.threads, crate::pipeline::ThreadsConfig::default());
+        assert_eq!(cfg.publish, crate::publish::PublishConfig::default());
         let rig = Rig::builtin_uav();
         assert_eq!(rig.cameras[0].r_rig_cam, Rotation3::identity());
     }

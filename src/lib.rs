@@ -13,6 +13,7 @@ pub mod config;
 pub mod experiment;
 pub mod geometry;
 pub mod pipeline;
+pub mod publish;
 pub mod service;
 pub mod sim;
 pub mod track;

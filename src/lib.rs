@@ -8,6 +8,8 @@
 //! (the paper's figures and the stage timings).
 pub mod bag;
 pub mod bench;
+pub mod camera;
+pub mod cli;
 pub mod config;
 pub mod experiment;
 pub mod geometry;

@@ -22,6 +22,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Writes a bag's frames into V4L2 output devices (v4l2loopback) at the recorded pace.
+    Feed(spherevo::cli::feed::FeedArgs),
+    /// Records the cameras into a bag.
+    Record(spherevo::cli::record::RecordArgs),
+    /// The daemon: V4L2 cameras, trigger, pipeline, publishers.
+    Run(spherevo::cli::run::RunArgs),
     /// Reproduces a figure of the paper on simulated data.
     Experiment {
         /// calib-accuracy, calib-measurements, calib-rotation-variation,
@@ -66,8 +72,20 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
+fn run(cli: Cli) -> Result<(), spherevo::cli::CliError> {
     match cli.command {
+        Command::Feed(args) => {
+            spherevo::cli::feed::run(&args)?;
+            Ok(())
+        }
+        Command::Record(args) => {
+            spherevo::cli::record::run(&args)?;
+            Ok(())
+        }
+        Command::Run(args) => {
+            spherevo::cli::run::run(&args)?;
+            Ok(())
+        }
         Command::Experiment {
             name,
             trials,

@@ -186,6 +186,8 @@ pub struct Config {
     pub odometry: crate::pipeline::OdometryConfig,
     #[serde(default)]
     pub threads: crate::pipeline::ThreadsConfig,
+    #[serde(default)]
+    pub trigger: crate::camera::TriggerConfig,
 }
 
 /// Parses TOML text into `T`, reporting the key path of any error.
@@ -255,6 +257,7 @@ impl Config {
             tracker: Default::default(),
             odometry: Default::default(),
             threads: Default::default(),
+            trigger: Default::default(),
         }
     }
 
@@ -293,6 +296,13 @@ impl Config {
                 "expected a positive length in metres",
             ));
         }
+        self.trigger
+            .validate()
+            .map_err(|(key, message)| ConfigError {
+                file: file.to_path_buf(),
+                key,
+                message,
+            })?;
         crate::pipeline::PipelineOptions::from_config(self)
             .validate()
             .map_err(|(key, message)| ConfigError {

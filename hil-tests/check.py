@@ -1,0 +1,294 @@
+#!/usr/bin/env python3
+"""Host-side checks of a hil-tests run: reads what the guest left in the
+share's out/ folder and the MAVLink recorded by mavlink_rx.py, prints the
+summary, exits non-zero if a check fails."""
+import argparse
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+
+FAILS = []
+LINES = []
+
+
+def say(s):
+    LINES.append(s)
+    print(s)
+
+
+def check(ok, what):
+    say(("  ok    " if ok else "  FAIL  ") + what)
+    if not ok:
+        FAILS.append(what)
+
+
+def last_json(path):
+    """The last line of a file that parses as a JSON object, or None."""
+    try:
+        with open(path, errors="replace") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        line = line.strip()
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except ValueError:
+                continue
+    return None
+
+
+def capture(out, args):
+    say("scenario capture: feed 3 loopback devices, `spherevo record` the captures")
+    feed = last_json(os.path.join(out, "feed-capture.log"))
+    rec = last_json(os.path.join(out, "record.log"))
+    check(feed is not None, "feed printed its JSON summary")
+    check(rec is not None, "record printed its JSON summary")
+    if feed is None or rec is None:
+        return
+    say(f"    fed per camera: {feed['written']} (skipped late {feed['skipped_late']}, {feed['wall_s']:.1f} s)")
+    cams = rec["cameras"]
+    for c in cams:
+        say(f"    {c['name']} {c['device']}: captured {c['captured']}, dropped {c['dropped']} "
+            f"(driver {c['driver_dropped']}, queue {c['queue_dropped']}), opens {c['opens']}")
+    say(f"    recorded {rec['frame_sets']} complete frame sets in {rec['wall_s']:.1f} s, "
+        f"{rec['incomplete_skipped']} incomplete; assembly {rec['assembly']}")
+    fps = rec["frame_sets"] / max(rec["wall_s"], 1e-9)
+    check(all(c["captured"] >= 100 for c in cams), "every camera captured >= 100 frames (20 s at 30 fps fed)")
+    check(rec["frame_sets"] >= 100, f"record wrote >= 100 complete frame sets ({fps:.1f} sets/s)")
+    bag = os.path.join(out, "rec.mcap")
+    check(os.path.getsize(bag) > 0 if os.path.exists(bag) else False, "the recorded bag came back over 9p")
+    if os.path.exists(bag):
+        r = subprocess.run([args.bin, "replay", bag, "--json"], capture_output=True, text=True, timeout=240)
+        if r.returncode == 0:
+            j = last_json_text(r.stdout)
+            say(f"    host replay of the recorded bag: {j}")
+            check(j is not None and j.get("frames", 0) == rec["frame_sets"], "the host replays the recorded bag (frame count matches)")
+        elif "unrecognized subcommand" in r.stderr:
+            say("    (replay not in this build: bag not replayed on the host)")
+        else:
+            check(False, f"host replay of the recorded bag: {r.stderr.strip()[-300:]}")
+
+
+def read_tum(path):
+    """[(t_ns, x, y, z)] of a TUM file."""
+    rows = []
+    try:
+        for line in open(path):
+            f = line.split()
+            if len(f) >= 4 and not line.startswith("#"):
+                sec, _, frac = f[0].partition(".")
+                t_ns = int(sec) * 10**9 + int((frac + "000000000")[:9])
+                rows.append((t_ns, float(f[1]), float(f[2]), float(f[3])))
+    except OSError:
+        pass
+    return rows
+
+
+def read_poses(path):
+    """Rows of a --pose-log CSV as dicts of ints/floats."""
+    rows = []
+    try:
+        lines = open(path).read().splitlines()
+    except OSError:
+        return rows
+    if not lines:
+        return rows
+    keys = lines[0].split(",")
+    for line in lines[1:]:
+        v = line.split(",")
+        if len(v) == len(keys):
+            rows.append({k: (float(x) if "." in x else int(x)) for k, x in zip(keys, v)})
+    return rows
+
+
+def read_events(out):
+    ev = {}
+    try:
+        for line in open(os.path.join(out, "events.txt")):
+            k, _, v = line.strip().partition(" ")
+            if v:
+                ev[k] = int(v)
+    except OSError:
+        pass
+    return ev
+
+
+def umeyama_ate(est, gt):
+    """RMSE after a 7-DoF similarity alignment of est onto gt (N x 3 lists)."""
+    import numpy as np
+
+    x = np.asarray(est, float).T
+    y = np.asarray(gt, float).T
+    mx, my = x.mean(1, keepdims=True), y.mean(1, keepdims=True)
+    xc, yc = x - mx, y - my
+    n = x.shape[1]
+    cov = yc @ xc.T / n
+    u, d, vt = np.linalg.svd(cov)
+    sgn = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sgn[2, 2] = -1
+    r = u @ sgn @ vt
+    var = (xc**2).sum() / n
+    scale = np.trace(np.diag(d) @ sgn) / var if var > 0 else 1.0
+    t = my - scale * r @ mx
+    err = y - (scale * r @ x + t)
+    return float(np.sqrt((err**2).sum(0).mean())), float(scale)
+
+
+def path_len(p):
+    return sum(math.dist(p[i][1:4], p[i + 1][1:4]) for i in range(len(p) - 1))
+
+
+def match_gt(est, gt, start_ns, rate, t0_ns):
+    """Pairs (est xyz, gt xyz): an estimate at guest time t shows bag time
+    t0 + (t - start) * rate; the ground-truth pose nearest that time."""
+    import bisect
+
+    gts = [g[0] for g in gt]
+    pairs = []
+    for e in est:
+        bag_t = t0_ns + (e[0] - start_ns) * rate
+        i = bisect.bisect_left(gts, bag_t)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(gt)), key=lambda j: abs(gts[j] - bag_t), default=None)
+        if best is not None and abs(gts[best] - bag_t) < 40e6:
+            pairs.append((e[1:4], gt[best][1:4]))
+    return pairs
+
+
+def run_summary(out, name):
+    j = last_json(os.path.join(out, f"run-{name}.log"))
+    check(j is not None, f"{name}: `spherevo run` printed its JSON summary (clean exit)")
+    if j:
+        say(f"    run: {j['frame_sets']} frame sets, {j['published']} poses ({j['ok']} ok, {j['degraded']} degraded, "
+            f"{j['lost']} lost), {j['dropped']} dropped by the pipeline, {j['resets']} resets, "
+            f"latency p50 {j['latency_ms']['p50']:.0f} ms p99 {j['latency_ms']['p99']:.0f} ms, shutdown {j['shutdown_ms']:.0f} ms")
+        for c in j["cameras"]:
+            say(f"    {c['name']} {c['device']}: captured {c['captured']}, dropped {c['dropped']}, opens {c['opens']}, failures {c['failures']}")
+    return j
+
+
+def feeders(out, name):
+    written = [0, 0, 0]
+    for c in range(3):
+        for line in open(os.path.join(out, f"feed-{name}-{c}.log"), errors="replace") if os.path.exists(os.path.join(out, f"feed-{name}-{c}.log")) else []:
+            line = line.strip()
+            if line.startswith("{"):
+                try:
+                    written[c] += json.loads(line)["written"][c]
+                except (ValueError, KeyError, IndexError):
+                    pass
+    say(f"    fed per camera: {written}")
+    return written
+
+
+def sigterm(out, name, ev):
+    a, b = ev.get(f"{name}-sigterm"), ev.get(f"{name}-exited")
+    if a is None or b is None:
+        check(False, f"{name}: SIGTERM times recorded")
+        return
+    dt = (b - a) / 1e9
+    check(dt < 1.0, f"scenario 4 ({name}): SIGTERM -> exit in {dt:.2f} s (< 1 s)")
+    shm = open(os.path.join(out, f"{name}-shm-after.txt")).read().split() if os.path.exists(os.path.join(out, f"{name}-shm-after.txt")) else ["?"]
+    check(shm == [], f"scenario 4 ({name}): /dev/shm empty after exit ({shm})")
+
+
+def nominal(out, args, gt, t0_ns):
+    say("scenario 1 nominal: three feeders in step, `spherevo run` on the loopback captures")
+    j = run_summary(out, "nominal")
+    fed = feeders(out, "nominal")
+    ev = read_events(out)
+    if j:
+        check(j["published"] >= 50, "nominal: >= 50 poses published")
+        check(all(c["captured"] >= 0.8 * f for c, f in zip(j["cameras"], fed)), "nominal: every camera captured >= 80 % of the frames fed")
+    est = read_tum(os.path.join(out, "nominal.tum"))
+    start = int(open(os.path.join(out, "nominal-start_ns")).read()) if os.path.exists(os.path.join(out, "nominal-start_ns")) else None
+    rate = float(open(os.path.join(args.share, "in", "rate")).read())
+    fj = last_json(os.path.join(out, "feed-nominal-0.log"))
+    if fj and "t0_ns" in fj:
+        t0_ns = fj["t0_ns"]
+    if gt and est and start:
+        pairs = match_gt(est, gt, start, rate, t0_ns)
+        if len(pairs) >= 10:
+            ate, scale = umeyama_ate([p[0] for p in pairs], [p[1] for p in pairs])
+            gl = sum(math.dist(pairs[i][1], pairs[i + 1][1]) for i in range(len(pairs) - 1))
+            say(f"    TUM trajectory: {len(est)} poses, {len(pairs)} matched to ground truth, path {gl:.2f} m, "
+                f"ATE {ate * 1000:.1f} mm ({100 * ate / max(gl, 1e-9):.2f} %), sim3 scale {scale:.3f}")
+            check(ate <= 0.05 * gl, "nominal: ATE <= 5 % of the path (TCG bound)")
+        else:
+            check(False, f"nominal: only {len(pairs)} poses matched to ground truth")
+    else:
+        check(False, "nominal: trajectory, ground truth and start time present")
+    sigterm(out, "nominal", ev)
+
+
+def lost(out, args):
+    say("scenario 2: camera 1's feeder stopped mid-run, then restarted")
+    j = run_summary(out, "lost")
+    feeders(out, "lost")
+    ev = read_events(out)
+    poses = read_poses(os.path.join(out, "lost-poses.csv"))
+    t_stop, t_back = ev.get("lost-camera1-stopped"), ev.get("lost-camera1-restarted")
+    if not poses or t_stop is None or t_back is None:
+        check(False, "scenario 2: pose log and events present")
+        return
+    degraded = lambda p: (p["status"] & 2) != 0 or p["cameras_used"] < 3
+    during = [p for p in poses if t_stop <= p["timestamp_ns"] <= t_back]
+    first_deg = next((p for p in poses if p["timestamp_ns"] >= t_stop and degraded(p)), None)
+    first_rec = next((p for p in poses if p["timestamp_ns"] >= t_back and not degraded(p) and p["status"] & 4 == 0), None)
+    say(f"    poses during the outage ({(t_back - t_stop) / 1e9:.1f} s): {len(during)}, degraded {sum(degraded(p) for p in during)}")
+    if first_deg:
+        say(f"    first degraded pose {(first_deg['timestamp_ns'] - t_stop) / 1e9:.2f} s after the feeder stopped (cameras_used {first_deg['cameras_used']})")
+    if first_rec:
+        say(f"    first full pose {(first_rec['timestamp_ns'] - t_back) / 1e9:.2f} s after the feeder restarted")
+    check(len(during) >= 5, "scenario 2: poses keep coming while the camera is lost")
+    check(first_deg is not None, "scenario 2: poses flagged degraded while the camera is lost")
+    check(first_rec is not None, "scenario 2: full poses again after the camera is back")
+    if j:
+        c1 = j["cameras"][1]
+        check(c1["opens"] >= 2, f"scenario 2: camera 1 was reopened ({c1['opens']} opens)")
+    sigterm(out, "lost", ev)
+
+
+def last_json_text(text):
+    for line in reversed(text.splitlines()):
+        line = line.strip()
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except ValueError:
+                pass
+    return None
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--share", required=True)
+    ap.add_argument("--console", required=True)
+    ap.add_argument("--bin", required=True)
+    ap.add_argument("--bag", required=True)
+    ap.add_argument("--gt", help="ground truth of the bag (TUM, bag time)")
+    ap.add_argument("--elapsed", type=float, default=0)
+    args = ap.parse_args()
+    out = os.path.join(args.share, "out")
+    console = open(args.console, errors="replace").read()
+    m = re.search(r"HIL-GUEST-BOOTED uptime=([0-9.]+)", console)
+    say(f"guest booted to /init at {m.group(1) if m else '?'} s of guest uptime")
+    capture(out, args)
+    gt = read_tum(args.gt) if args.gt else []
+    t0_ns = gt[0][0] if gt else 0
+    nominal(out, args, gt, t0_ns)
+    lost(out, args)
+    say("scenario 3 gpio: " + (open(os.path.join(out, "gpio.txt")).read().strip() if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"))
+    say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
+    with open(os.path.join(out, "summary.txt"), "w") as f:
+        f.write("\n".join(LINES) + "\n")
+    return 1 if FAILS else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,260 @@
+//! `spherevo run --config FILE`: the daemon. The configured V4L2 cameras
+//! ([`CameraSource`], assembled by `[trigger]`) feed the pipeline in
+//! realtime mode (late work is dropped, never queued); poses go to the
+//! configured sinks.
+//!
+//! Sinks: `--tum FILE` (TUM trajectory) and `--pose-log FILE` (one CSV line
+//! per pose: time, sequence, status bits, cameras used, inliers, position;
+//! what the field log and the HIL checks read).
+//!
+//! Stops cleanly on SIGTERM/SIGINT (or after `--duration`): the stop flags
+//! of the pipeline and of the cameras are set from the signal handler, the
+//! camera threads close their devices, the sinks are flushed, and a summary
+//! (with `--json`, one JSON object as the last stdout line) is printed.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use clap::Args;
+
+use super::CliError;
+use crate::camera::{monotonic_ns, CameraSource, CaptureOptions};
+use crate::config::{Config, Rig};
+use crate::pipeline::{
+    Mode, PipelineBuilder, PoseEstimate, PoseSink, PoseStatus, SinkError, TumFileSink,
+};
+
+#[derive(Args, Debug, Clone)]
+pub struct RunArgs {
+    /// Service configuration (`config/spherevo.toml`).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Write the estimated trajectory (TUM format).
+    #[arg(long)]
+    pub tum: Option<PathBuf>,
+    /// Write one CSV line per pose (time, status, cameras used, position).
+    #[arg(long)]
+    pub pose_log: Option<PathBuf>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Print a JSON summary as the last line of stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `--pose-log`: `timestamp_ns,sequence,status,cameras_used,inliers,reset_counter,x,y,z`.
+pub struct PoseLogSink {
+    out: BufWriter<File>,
+}
+
+impl PoseLogSink {
+    pub fn create(path: &std::path::Path) -> std::io::Result<Self> {
+        let mut out = BufWriter::new(File::create(path)?);
+        writeln!(
+            out,
+            "timestamp_ns,sequence,status,cameras_used,inliers,reset_counter,x,y,z"
+        )?;
+        Ok(Self { out })
+    }
+}
+
+impl PoseSink for PoseLogSink {
+    fn publish(&mut self, p: &PoseEstimate) -> Result<(), SinkError> {
+        let t = p.t_world_rig.translation.vector;
+        writeln!(
+            self.out,
+            "{},{},{},{},{},{},{:.6},{:.6},{:.6}",
+            p.timestamp_ns,
+            p.sequence,
+            p.status.bits(),
+            p.cameras_used,
+            p.inliers,
+            p.reset_counter,
+            t.x,
+            t.y,
+            t.z
+        )?;
+        // Small and line-oriented: flushed per pose so a killed run keeps it.
+        self.out.flush()?;
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<(), SinkError> {
+        Ok(self.out.flush()?)
+    }
+}
+
+/// Counts poses by status (the summary).
+#[derive(Default)]
+struct StatusCounter {
+    ok: u64,
+    degraded: u64,
+    lost: u64,
+}
+
+impl PoseSink for StatusCounter {
+    fn publish(&mut self, p: &PoseEstimate) -> Result<(), SinkError> {
+        if p.status.contains(PoseStatus::LOST) {
+            self.lost += 1;
+        } else if p.status.contains(PoseStatus::DEGRADED) {
+            self.degraded += 1;
+        } else {
+            self.ok += 1;
+        }
+        Ok(())
+    }
+}
+
+pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
+    let cfg = Config::load(&args.config)?;
+    let rig = Rig::from_cameras(&cfg.cameras);
+    let mut pipeline = PipelineBuilder::from_config(&cfg, &rig)
+        .mode(Mode::Realtime)
+        .record_trajectory(false)
+        .monotonic_clock(monotonic_ns)
+        .build()?;
+    let mut tum = match &args.tum {
+        Some(p) => Some(TumFileSink::create(p).map_err(|e| format!("{}: {e}", p.display()))?),
+        None => None,
+    };
+    let mut pose_log = match &args.pose_log {
+        Some(p) => Some(PoseLogSink::create(p).map_err(|e| format!("{}: {e}", p.display()))?),
+        None => None,
+    };
+    let mut counter = StatusCounter::default();
+    let mut source = CameraSource::start(&cfg.cameras, &cfg.trigger, CaptureOptions::default())
+        .map_err(|e| format!("{}: {e}", args.config.display()))?;
+
+    // One flag for the signals and the timer; a watcher forwards it to the
+    // pipeline and the cameras (both loops check their own flag).
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, stop.clone())
+            .map_err(|e| format!("cannot install the signal handler: {e}"))?;
+    }
+    let done = Arc::new(AtomicBool::new(false));
+    let watcher = {
+        let (stop, done) = (stop.clone(), done.clone());
+        let (p_stop, s_stop) = (pipeline.stop_handle(), source.stop_handle());
+        let end = args
+            .duration
+            .map(|d| Instant::now() + Duration::from_secs_f64(d.max(0.0)));
+        std::thread::spawn(move || {
+            while !done.load(Ordering::Relaxed) {
+                if stop.load(Ordering::Relaxed) || end.is_some_and(|e| Instant::now() >= e) {
+                    p_stop.store(true, Ordering::Relaxed);
+                    s_stop.store(true, Ordering::Relaxed);
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        })
+    };
+    eprintln!(
+        "spherevo run: {} cameras, trigger {:?}",
+        cfg.cameras.len(),
+        cfg.trigger.mode
+    );
+    let started = Instant::now();
+    let result = {
+        let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut counter];
+        if let Some(t) = tum.as_mut() {
+            sinks.push(t);
+        }
+        if let Some(l) = pose_log.as_mut() {
+            sinks.push(l);
+        }
+        pipeline.run(&mut source, &mut sinks)
+    };
+    let stopping = Instant::now();
+    source.shutdown();
+    done.store(true, Ordering::Relaxed);
+    let _ = watcher.join();
+    let report = result?;
+    let cameras = source.camera_stats();
+    let assembly = source.assembly_stats();
+    let summary = serde_json::json!({
+        "frame_sets": report.frames,
+        "published": report.published,
+        "ok": counter.ok,
+        "degraded": counter.degraded,
+        "lost": counter.lost,
+        "dropped": report.dropped,
+        "resets": report.resets,
+        "wall_s": started.elapsed().as_secs_f64(),
+        "shutdown_ms": stopping.elapsed().as_secs_f64() * 1e3,
+        "latency_ms": {
+            "p50": report.latency_ms.p50,
+            "p99": report.latency_ms.p99,
+            "max": report.latency_ms.max,
+        },
+        "assembly": {
+            "complete": assembly.complete,
+            "degraded": assembly.degraded,
+            "dropped": assembly.dropped,
+            "frames_discarded": assembly.frames_discarded,
+        },
+        "cameras": cameras.iter().map(|c| c.to_json()).collect::<Vec<_>>(),
+    });
+    println!(
+        "run: {} frame sets, {} poses ({} ok, {} degraded, {} lost), {} dropped, {} resets",
+        report.frames,
+        report.published,
+        counter.ok,
+        counter.degraded,
+        counter.lost,
+        report.dropped,
+        report.resets
+    );
+    if args.json {
+        println!("{summary}");
+    }
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_config_is_an_error_naming_it() {
+        let args = RunArgs {
+            config: PathBuf::from("/nonexistent/spherevo.toml"),
+            tum: None,
+            pose_log: None,
+            duration: Some(0.1),
+            json: false,
+        };
+        let e = run(&args).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/spherevo.toml"), "{e}");
+    }
+
+    #[test]
+    fn pose_log_writes_one_line_per_pose() {
+        let path =
+            std::env::temp_dir().join(format!("spherevo-poselog-{}.csv", std::process::id()));
+        let mut s = PoseLogSink::create(&path).unwrap();
+        let p = PoseEstimate {
+            sequence: 7,
+            timestamp_ns: 123,
+            t_world_rig: nalgebra::Isometry3::translation(1.0, 2.0, 3.0),
+            status: PoseStatus::OK | PoseStatus::DEGRADED,
+            inliers: 50,
+            cameras_used: 2,
+            reset_counter: 0,
+            covariance: [0.0; 21],
+        };
+        s.publish(&p).unwrap();
+        s.finish().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 2);
+        assert_eq!(lines[1], "123,7,3,2,50,0,1.000000,2.000000,3.000000");
+    }
+}

@@ -8,6 +8,7 @@
 //! (the paper's figures and the stage timings).
 pub mod bag;
 pub mod bench;
+pub mod cli;
 pub mod config;
 pub mod experiment;
 pub mod geometry;

@@ -22,6 +22,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Runs the whole pipeline on a bag, or on the built-in synthetic flight.
+    Replay(spherevo::cli::replay::ReplayArgs),
+    /// Renders a synthetic flight into a bag or a folder of PNGs.
+    Sim(spherevo::cli::sim::SimArgs),
     /// Reproduces a figure of the paper on simulated data.
     Experiment {
         /// calib-accuracy, calib-measurements, calib-rotation-variation,
@@ -66,8 +70,16 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
+fn run(cli: Cli) -> Result<(), spherevo::cli::CliError> {
     match cli.command {
+        Command::Replay(args) => {
+            spherevo::cli::replay::run(&args)?;
+            Ok(())
+        }
+        Command::Sim(args) => {
+            spherevo::cli::sim::run(&args)?;
+            Ok(())
+        }
         Command::Experiment {
             name,
             trials,

@@ -50,6 +50,7 @@
 //!
 //! [`integrate`]: crate::geometry::scale::integrate
 
+pub mod bag_source;
 pub mod covariance;
 pub mod eval;
 pub mod frontend;
@@ -59,6 +60,7 @@ pub mod runner;
 pub mod sources;
 pub mod structure;
 
+pub use bag_source::BagSource;
 pub use eval::{TumFileSink, TumWriter};
 pub use frontend::{CameraFeatures, CameraFrontend, TrackedBearing};
 pub use odometry::Odometry;
@@ -100,6 +102,9 @@ pub enum SourceError {
     Camera { camera: usize, message: String },
     #[error("i/o: {0}")]
     Io(#[from] std::io::Error),
+    /// A bag record could not be read (names the bag and the record).
+    #[error("{0}")]
+    Bag(Box<crate::bag::BagError>),
     #[error("{0}")]
     Other(String),
 }

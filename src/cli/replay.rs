@@ -1,0 +1,225 @@
+//! `spherevo replay [BAG]`: the whole pipeline on a bag, or with no bag on
+//! the built-in synthetic flight (300 frame sets of the paper's three-camera
+//! rig in the textured hallway, rendered into memory first so that the
+//! reported rate is the pipeline's alone).
+//!
+//! The rig is the source's: the bag's `rig.toml`, or the built-in rig for
+//! the built-in flight. `--config` supplies every other table (estimator,
+//! tracker, odometry, threads); its `[[cameras]]` blocks are only compared
+//! with the source's rig (a mismatch is a warning).
+//!
+//! Output: a short human summary (ATE, path length, rate, resets, drops,
+//! latency), `--tum`/`--tum-gt` trajectories, `--plot` a top and side view of
+//! both trajectories (SVG), and with `--json` DESIGN.md's replay object as
+//! the last line of stdout.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::config::{Config, Rig, RigConfig};
+use crate::pipeline::{
+    eval::write_tum_file, BagSource, FrameSource, MemorySource, Mode, PipelineBuilder,
+    PoseEstimate, PoseSink, RenderedSource, ReplayReport, SinkError, TumFileSink,
+};
+use crate::sim::render::BUILTIN_FRAMES;
+
+use super::{opt, CliError};
+
+#[derive(Args, Debug, Clone)]
+pub struct ReplayArgs {
+    /// MCAP bag to replay (default: the built-in flight, rendered in memory).
+    pub bag: Option<PathBuf>,
+    /// Service configuration (default: built-in defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Writes the estimated trajectory (TUM format: t x y z qx qy qz qw).
+    #[arg(long)]
+    pub tum: Option<PathBuf>,
+    /// Writes the ground truth, relative to the first frame set (TUM).
+    #[arg(long)]
+    pub tum_gt: Option<PathBuf>,
+    /// Prints the replay JSON object as the last line of stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Paces the frame sets at their recorded rate; latency is then measured
+    /// from each frame set's timestamp to its publication, and late stages
+    /// drop the oldest work instead of queueing it.
+    #[arg(long)]
+    pub realtime: bool,
+    /// Writes an SVG plot of the estimated and true trajectories.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Seed of the built-in flight (textures, path, sensor noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Frame sets of the built-in flight.
+    #[arg(long, default_value_t = BUILTIN_FRAMES as u64)]
+    pub frames: u64,
+}
+
+/// A pose sink that advances the progress bar.
+struct ProgressSink(ProgressBar);
+
+impl PoseSink for ProgressSink {
+    fn publish(&mut self, _pose: &PoseEstimate) -> Result<(), SinkError> {
+        self.0.inc(1);
+        Ok(())
+    }
+}
+
+fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    // Hidden automatically when stderr is not a terminal.
+    let bar = ProgressBar::new(len);
+    let style = ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+/// Warns when `--config` describes other cameras than the source.
+fn check_rig(cfg: &Config, source_rig: &RigConfig, explicit: bool) {
+    if explicit && cfg.cameras != source_rig.cameras {
+        eprintln!(
+            "spherevo: warning: the cameras of --config differ from the source's rig; \
+             using the source's rig (its rig.toml, or the built-in rig)"
+        );
+    }
+}
+
+pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
+    let explicit = args.config.is_some();
+    let mut cfg = match &args.config {
+        Some(p) => Config::load(p)?,
+        None => Config::with_rig(RigConfig::builtin_uav()),
+    };
+    let report = match &args.bag {
+        Some(path) => {
+            let source = BagSource::open(path)?;
+            let rig_cfg = source.rig().clone();
+            check_rig(&cfg, &rig_cfg, explicit);
+            cfg.cameras = rig_cfg.cameras.clone();
+            let n = source.frame_set_count();
+            run_source(args, &cfg, &Rig::from_cameras(&rig_cfg.cameras), source, n)?
+        }
+        None => {
+            if args.frames < 2 {
+                return Err("--frames must be at least 2".into());
+            }
+            let rig_cfg = RigConfig::builtin_uav();
+            check_rig(&cfg, &rig_cfg, explicit);
+            let t0 = Instant::now();
+            let bar = progress_bar(args.frames, "render");
+            let mut rendered = RenderedSource::builtin_flight(args.seed, args.frames);
+            let mut frames = Vec::with_capacity(args.frames as usize);
+            while let Some(f) = rendered.next_frame_set() {
+                frames.push(f?);
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            eprintln!(
+                "rendered the built-in flight (seed {}): {} frame sets in {:.1} s",
+                args.seed,
+                frames.len(),
+                t0.elapsed().as_secs_f64()
+            );
+            let n = frames.len() as u64;
+            let rig = rendered.renderer().rig().clone();
+            run_source(args, &cfg, &rig, MemorySource::new(frames), n)?
+        }
+    };
+    if let Some(p) = &args.tum_gt {
+        if report.ground_truth.is_empty() {
+            return Err(format!("--tum-gt {}: the source has no ground truth", p.display()).into());
+        }
+        write_tum_file(
+            p,
+            report
+                .ground_truth
+                .iter()
+                .map(|g| (g.timestamp_ns, &g.t_world_rig)),
+        )
+        .map_err(|e| format!("{}: cannot write: {e}", p.display()))?;
+    }
+    if let Some(p) = &args.plot {
+        super::plot::write_svg(p, &report)
+            .map_err(|e| format!("{}: cannot write the plot: {e}", p.display()))?;
+    }
+    print!("{}", summary(&report, args.realtime));
+    if args.json {
+        println!("{}", report.to_json());
+    }
+    Ok(report)
+}
+
+fn run_source(
+    args: &ReplayArgs,
+    cfg: &Config,
+    rig: &Rig,
+    source: impl FrameSource,
+    frames_hint: u64,
+) -> Result<ReplayReport, CliError> {
+    let mode = if args.realtime {
+        Mode::Realtime
+    } else {
+        Mode::Offline
+    };
+    let mut pipeline = PipelineBuilder::from_config(cfg, rig)
+        .mode(mode)
+        .pace_source(args.realtime)
+        .build()?;
+    let mut tum = match &args.tum {
+        Some(p) => Some(
+            TumFileSink::create(p).map_err(|e| format!("{}: cannot create: {e}", p.display()))?,
+        ),
+        None => None,
+    };
+    let bar = progress_bar(frames_hint, "replay");
+    let mut progress = ProgressSink(bar.clone());
+    let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut progress];
+    if let Some(t) = tum.as_mut() {
+        sinks.push(t);
+    }
+    let result = pipeline.run(source, &mut sinks);
+    bar.finish_and_clear();
+    Ok(result?)
+}
+
+/// The human summary printed before the JSON line.
+pub fn summary(r: &ReplayReport, realtime: bool) -> String {
+    let mut s = String::new();
+    s.push_str(&format!(
+        "frame sets: {} read, {} published, {} dropped, {} resets, {} keyframes\n",
+        r.frames, r.published, r.dropped, r.resets, r.odometry.keyframes
+    ));
+    s.push_str(&format!(
+        "rate: {:.0} frame sets/s ({:.2} s wall)\n",
+        r.frame_sets_per_s, r.wall_s
+    ));
+    s.push_str(&format!(
+        "latency ({}): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms\n",
+        if realtime {
+            "frame-set timestamp to publication"
+        } else {
+            "processing per frame set"
+        },
+        r.latency_ms.p50,
+        r.latency_ms.p99,
+        r.latency_ms.max
+    ));
+    match r.path_length_m {
+        Some(len) => s.push_str(&format!(
+            "accuracy vs ground truth (after a 7-DoF similarity alignment): ATE {} m RMSE = {} % \
+             of the {len:.2} m path, RPE {} deg/m\n",
+            opt(r.ate_rmse_m, 4),
+            opt(r.ate_percent, 3),
+            opt(r.rpe_rot_deg_per_m, 3)
+        )),
+        None => s.push_str("accuracy: no ground truth in the source\n"),
+    }
+    s
+}

@@ -22,6 +22,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Runs the whole pipeline on a bag, or on the built-in synthetic flight.
+    Replay(spherevo::cli::replay::ReplayArgs),
+    /// Renders a synthetic flight into a bag or a folder of PNGs.
+    Sim(spherevo::cli::sim::SimArgs),
     /// Writes a bag's frames into V4L2 output devices (v4l2loopback) at the recorded pace.
     Feed(spherevo::cli::feed::FeedArgs),
     /// Records the cameras into a bag.
@@ -74,6 +78,14 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<(), spherevo::cli::CliError> {
     match cli.command {
+        Command::Replay(args) => {
+            spherevo::cli::replay::run(&args)?;
+            Ok(())
+        }
+        Command::Sim(args) => {
+            spherevo::cli::sim::run(&args)?;
+            Ok(())
+        }
         Command::Feed(args) => {
             spherevo::cli::feed::run(&args)?;
             Ok(())

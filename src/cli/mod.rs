@@ -8,8 +8,19 @@
 //! which exits non-zero.
 
 pub mod feed;
+pub mod plot;
 pub mod record;
+pub mod replay;
 pub mod run;
+pub mod sim;
 
 /// An error of a subcommand; its message names the file, key or device.
 pub type CliError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Formats an optional number for the human summary.
+pub(crate) fn opt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) => format!("{x:.digits$}"),
+        None => "n/a".to_string(),
+    }
+}

@@ -58,8 +58,10 @@ def capture(out, args):
     say(f"    recorded {rec['frame_sets']} complete frame sets in {rec['wall_s']:.1f} s, "
         f"{rec['incomplete_skipped']} incomplete; assembly {rec['assembly']}")
     fps = rec["frame_sets"] / max(rec["wall_s"], 1e-9)
-    check(all(c["captured"] >= 100 for c in cams), "every camera captured >= 100 frames (20 s at 30 fps fed)")
-    check(rec["frame_sets"] >= 100, f"record wrote >= 100 complete frame sets ({fps:.1f} sets/s)")
+    rate = float(open(os.path.join(out, "rate")).read())
+    fed = rec["wall_s"] * 10 * rate
+    check(all(c["captured"] >= 0.7 * fed for c in cams), f"every camera captured >= 70 % of the ~{fed:.0f} frames fed while recording")
+    check(rec["frame_sets"] >= 0.5 * fed, f"record wrote >= 50 % of them as complete frame sets ({fps:.1f} sets/s)")
     bag = os.path.join(out, "rec.mcap")
     check(os.path.getsize(bag) > 0 if os.path.exists(bag) else False, "the recorded bag came back over 9p")
     if os.path.exists(bag):
@@ -173,17 +175,11 @@ def run_summary(out, name):
 
 
 def feeders(out, name):
-    written = [0, 0, 0]
-    for c in range(3):
-        for line in open(os.path.join(out, f"feed-{name}-{c}.log"), errors="replace") if os.path.exists(os.path.join(out, f"feed-{name}-{c}.log")) else []:
-            line = line.strip()
-            if line.startswith("{"):
-                try:
-                    written[c] += json.loads(line)["written"][c]
-                except (ValueError, KeyError, IndexError):
-                    pass
-    say(f"    fed per camera: {written}")
-    return written
+    j = last_json(os.path.join(out, f"feed-{name}.log"))
+    check(j is not None, f"{name}: the feeder printed its JSON summary")
+    if j:
+        say(f"    fed per camera: {j['written']} ({j['skipped_late']} frame sets skipped late, {j['wall_s']:.1f} s)")
+    return j
 
 
 def sigterm(out, name, ev):
@@ -197,54 +193,52 @@ def sigterm(out, name, ev):
     check(shm == [], f"scenario 4 ({name}): /dev/shm empty after exit ({shm})")
 
 
-def nominal(out, args, gt, t0_ns):
-    say("scenario 1 nominal: three feeders in step, `spherevo run` on the loopback captures")
+def nominal(out, args, gt):
+    say("scenario 1 nominal: the bag fed once into three loopback devices, `spherevo run` on the captures")
     j = run_summary(out, "nominal")
-    fed = feeders(out, "nominal")
+    fj = feeders(out, "nominal")
     ev = read_events(out)
-    if j:
-        check(j["published"] >= 50, "nominal: >= 50 poses published")
-        check(all(c["captured"] >= 0.8 * f for c, f in zip(j["cameras"], fed)), "nominal: every camera captured >= 80 % of the frames fed")
+    if j and fj:
+        check(j["published"] >= 15, f"nominal: >= 15 poses published ({j['published']})")
+        check(all(c["captured"] >= 0.8 * f for c, f in zip(j["cameras"], fj["written"])),
+              "nominal: every camera captured >= 80 % of the frames fed")
     est = read_tum(os.path.join(out, "nominal.tum"))
-    start = int(open(os.path.join(out, "nominal-start_ns")).read()) if os.path.exists(os.path.join(out, "nominal-start_ns")) else None
-    rate = float(open(os.path.join(args.share, "in", "rate")).read())
-    fj = last_json(os.path.join(out, "feed-nominal-0.log"))
-    if fj and "t0_ns" in fj:
-        t0_ns = fj["t0_ns"]
-    if gt and est and start:
-        pairs = match_gt(est, gt, start, rate, t0_ns)
+    if gt and est and fj:
+        pairs = match_gt(est, gt, fj["start_ns"], fj["rate"], fj["t0_ns"])
         if len(pairs) >= 10:
             ate, scale = umeyama_ate([p[0] for p in pairs], [p[1] for p in pairs])
             gl = sum(math.dist(pairs[i][1], pairs[i + 1][1]) for i in range(len(pairs) - 1))
             say(f"    TUM trajectory: {len(est)} poses, {len(pairs)} matched to ground truth, path {gl:.2f} m, "
-                f"ATE {ate * 1000:.1f} mm ({100 * ate / max(gl, 1e-9):.2f} %), sim3 scale {scale:.3f}")
-            check(ate <= 0.05 * gl, "nominal: ATE <= 5 % of the path (TCG bound)")
+                f"ATE {ate * 1000:.1f} mm ({100 * ate / max(gl, 1e-9):.2f} % of the path), sim3 scale {scale:.3f}")
+            check(ate <= 0.05 * gl, "nominal: ATE <= 5 % of the path (bound for TCG, frames skipped)")
         else:
             check(False, f"nominal: only {len(pairs)} poses matched to ground truth")
     else:
-        check(False, "nominal: trajectory, ground truth and start time present")
+        check(False, "nominal: trajectory, ground truth and feeder report present")
     sigterm(out, "nominal", ev)
 
 
 def lost(out, args):
-    say("scenario 2: camera 1's feeder stopped mid-run, then restarted")
+    say("scenario 2: camera 1's device closed mid-run by the feeder, then reopened")
     j = run_summary(out, "lost")
-    feeders(out, "lost")
+    fj = feeders(out, "lost")
     ev = read_events(out)
     poses = read_poses(os.path.join(out, "lost-poses.csv"))
-    t_stop, t_back = ev.get("lost-camera1-stopped"), ev.get("lost-camera1-restarted")
-    if not poses or t_stop is None or t_back is None:
-        check(False, "scenario 2: pose log and events present")
+    outs = (fj or {}).get("outages") or []
+    if not poses or not outs or outs[0].get("reopened_ns") is None:
+        check(False, "scenario 2: pose log and a completed outage present")
         return
+    t_stop, t_back = outs[0]["closed_ns"], outs[0]["reopened_ns"]
     degraded = lambda p: (p["status"] & 2) != 0 or p["cameras_used"] < 3
     during = [p for p in poses if t_stop <= p["timestamp_ns"] <= t_back]
     first_deg = next((p for p in poses if p["timestamp_ns"] >= t_stop and degraded(p)), None)
     first_rec = next((p for p in poses if p["timestamp_ns"] >= t_back and not degraded(p) and p["status"] & 4 == 0), None)
-    say(f"    poses during the outage ({(t_back - t_stop) / 1e9:.1f} s): {len(during)}, degraded {sum(degraded(p) for p in during)}")
+    say(f"    outage {(t_back - t_stop) / 1e9:.1f} s; poses during it: {len(during)}, degraded {sum(degraded(p) for p in during)}")
     if first_deg:
-        say(f"    first degraded pose {(first_deg['timestamp_ns'] - t_stop) / 1e9:.2f} s after the feeder stopped (cameras_used {first_deg['cameras_used']})")
+        say(f"    first degraded pose {(first_deg['timestamp_ns'] - t_stop) / 1e9:.2f} s after the device closed "
+            f"(cameras_used {first_deg['cameras_used']})")
     if first_rec:
-        say(f"    first full pose {(first_rec['timestamp_ns'] - t_back) / 1e9:.2f} s after the feeder restarted")
+        say(f"    first full pose {(first_rec['timestamp_ns'] - t_back) / 1e9:.2f} s after the device reopened")
     check(len(during) >= 5, "scenario 2: poses keep coming while the camera is lost")
     check(first_deg is not None, "scenario 2: poses flagged degraded while the camera is lost")
     check(first_rec is not None, "scenario 2: full poses again after the camera is back")
@@ -280,8 +274,11 @@ def main():
     say(f"guest booted to /init at {m.group(1) if m else '?'} s of guest uptime")
     capture(out, args)
     gt = read_tum(args.gt) if args.gt else []
-    t0_ns = gt[0][0] if gt else 0
-    nominal(out, args, gt, t0_ns)
+    sp = last_json(os.path.join(out, "speed.log"))
+    rate = open(os.path.join(out, "rate")).read().strip() if os.path.exists(os.path.join(out, "rate")) else "?"
+    say(f"guest pipeline speed (offline replay of 12 frame sets): "
+        f"{sp['frame_sets_per_s']:.2f} frame sets/s; feed rate factor {rate} (bag: 10 fps)" if sp else "guest speed test: no result")
+    nominal(out, args, gt)
     lost(out, args)
     say("scenario 3 gpio: " + (open(os.path.join(out, "gpio.txt")).read().strip() if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"))
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")

@@ -2,39 +2,51 @@
 # Results go to /mnt/out; hil-tests/check.py judges them on the host. Every
 # command is bounded by `timeout`, so the guest always reaches poweroff.
 #
-# Times: /proc/uptime (CLOCK_BOOTTIME, equal to CLOCK_MONOTONIC in a guest
-# that never suspends), in ns, written to $OUT/events.txt as `name t_ns`.
+# Event times in $OUT/events.txt (`name t_ns`) come from /proc/uptime and are
+# only compared with each other; times compared with poses come from the
+# feeder's JSON report (CLOCK_MONOTONIC, the captures' time base).
 set -u
 OUT=/mnt/out
 IN=/mnt/in
-BAG=$IN/flight.mcap
+BAG=/in/flight.mcap
 CFG=$IN/hil.toml
-RATE=$(cat "$IN/rate" 2>/dev/null || echo 0.5)
-DEVS="/dev/video0 /dev/video1 /dev/video2"
+DUR=${HIL_SCENARIO_S:-45}
+DEVICES=/dev/video0,/dev/video1,/dev/video2
 now_ns() { awk '{printf "%.0f\n", $1 * 1000000000}' /proc/uptime; }
 event() { echo "$1 $(now_ns)" >>"$OUT/events.txt"; echo "HIL-EVENT $1"; }
 : >"$OUT/events.txt"
 ls -l /dev/video* 2>&1
 cat /sys/devices/virtual/video4linux/video*/name 2>&1
-ls /dev/gpiochip* 2>/dev/null
 echo "HIL: nproc=$(nproc) mem=$(awk '/MemTotal/ {print $2}' /proc/meminfo)kB"
 
-# feeder CAMERA START_NS LOG [extra args]: feeds camera CAMERA of the bag into
-# its loopback device, in step with the others (same START_NS).
-feeder() {
-    cam=$1 start=$2 logf=$3
-    shift 3
-    devs=""
+# ---- speed of this guest: the pipeline offline on 12 frame sets ----
+timeout 120 spherevo replay /in/small.mcap --config "$CFG" --json >"$OUT/speed.log" 2>&1
+FPS=$(tail -n 1 "$OUT/speed.log" | sed -n 's/.*"frame_sets_per_s":\([0-9.]*\).*/\1/p')
+# Feed at a rate the daemon can nearly keep up with (the bag is 10 fps),
+# unless the host fixed it.
+if [ -f "$IN/rate" ]; then RATE=$(cat "$IN/rate"); else
+    RATE=$(awk -v f="${FPS:-1}" 'BEGIN { r = 0.7 * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
+fi
+echo "$RATE" >"$OUT/rate"
+echo "HIL: guest pipeline speed ${FPS:-?} frame sets/s offline; feed rate $RATE"
+
+# feed LOG ARGS...: starts a feeder of all three cameras and waits (bounded)
+# until it has loaded the bag and started playing.
+feed() {
+    logf=$1
+    shift
+    timeout 200 spherevo feed "$BAG" --devices "$DEVICES" --rate "$RATE" --json "$@" \
+        >"$logf" 2>&1 &
+    feeder=$!
     i=0
-    for d in $DEVS; do
-        if [ "$i" = "$cam" ]; then devs="$devs,$d"; else devs="$devs,-"; fi
+    while ! grep -q "start_ns=" "$logf" 2>/dev/null && [ $i -lt 600 ]; do
+        usleep 200000
         i=$((i + 1))
     done
-    timeout 120 spherevo feed "$BAG" --devices "${devs#,}" --rate "$RATE" \
-        --start-ns "$start" --json "$@" >>"$logf" 2>&1 &
+    event "feeder-playing-$(basename "$logf" .log)"
 }
 
-# stop_run PID NAME: SIGTERM, then wait (bounded) and record how long it took.
+# stop_run PID NAME: SIGTERM, wait (bounded) and note how long it took.
 stop_run() {
     event "$2-sigterm"
     kill -TERM "$1" 2>/dev/null
@@ -47,74 +59,47 @@ stop_run() {
     ls -A /dev/shm >"$OUT/$2-shm-after.txt"
 }
 
-# ---- capture: one feeder for all cameras, `spherevo record` the captures ----
+# ---- capture: feed the three loopback devices, `spherevo record` the captures ----
 echo "HIL-SCENARIO capture"
-timeout 90 spherevo feed "$BAG" --devices /dev/video0,/dev/video1,/dev/video2 \
-    --rate "$RATE" --loop --duration 30 --json >"$OUT/feed-capture.log" 2>&1 &
-feed=$!
+feed "$OUT/feed-capture.log" --loop --duration 60
 timeout 60 spherevo record --config "$CFG" --out /tmp/rec.mcap --duration 12 --json \
     >"$OUT/record.log" 2>&1
 echo "HIL: record status $?"
-kill -TERM "$feed" 2>/dev/null
-wait "$feed"
+kill -TERM "$feeder" 2>/dev/null
+wait "$feeder"
 echo "HIL: feed status $?"
 cp /tmp/rec.mcap "$OUT/rec.mcap" 2>/dev/null
 rm -f /tmp/rec.mcap
 
-# ---- 1 nominal (+ 4 SIGTERM): three feeders in step, `spherevo run` ----
+# ---- 1 nominal (+ 4 SIGTERM): the bag played once, `spherevo run` on the captures ----
 echo "HIL-SCENARIO nominal"
-timeout 150 spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
+timeout 200 spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
     --pose-log "$OUT/nominal-poses.csv" --json >"$OUT/run-nominal.log" 2>&1 &
 run=$!
-start=$(( $(now_ns) + 4000000000 ))
-echo "$start" >"$OUT/nominal-start_ns"
-pids=""
-for c in 0 1 2; do
-    feeder $c "$start" "$OUT/feed-nominal-$c.log"
-    pids="$pids $!"
-done
-event nominal-feeders-started
-for p in $pids; do wait "$p"; done
-event nominal-feeders-done
-sleep 1
+feed "$OUT/feed-nominal.log" --duration "$DUR"
+wait "$feeder"
+event nominal-feeder-done
+sleep 2
 stop_run "$run" nominal
 
-# ---- 2 one camera lost mid-run, then back ----
+# ---- 2 one camera lost mid-run (its device closed), then back ----
 echo "HIL-SCENARIO camera-lost"
-timeout 150 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
+OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR * 2 / 3))")
+timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
     --pose-log "$OUT/lost-poses.csv" --json >"$OUT/run-lost.log" 2>&1 &
 run=$!
-start=$(( $(now_ns) + 4000000000 ))
-echo "$start" >"$OUT/lost-start_ns"
-feeder 0 "$start" "$OUT/feed-lost-0.log"
-f0=$!
-feeder 1 "$start" "$OUT/feed-lost-1.log"
-f1=$!
-feeder 2 "$start" "$OUT/feed-lost-2.log"
-f2=$!
-LOSE_AT=$(cat "$IN/lose_at_s" 2>/dev/null || echo 12)
-BACK_AFTER=$(cat "$IN/back_after_s" 2>/dev/null || echo 8)
-sleep "$LOSE_AT"
-event lost-camera1-stopped
-kill -TERM "$f1"
-wait "$f1"
-sleep "$BACK_AFTER"
-feeder 1 "$start" "$OUT/feed-lost-1.log"
-f1=$!
-event lost-camera1-restarted
-wait "$f0"
-wait "$f1"
-wait "$f2"
-event lost-feeders-done
-sleep 1
+feed "$OUT/feed-lost.log" --duration "$DUR" --outage "$OUTAGE"
+wait "$feeder"
+event lost-feeder-done
+sleep 2
 stop_run "$run" lost
 
 # ---- 3 GPIO trigger: needs gpio-sim (or gpio-mockup) in the kernel ----
 echo "HIL-SCENARIO gpio"
 if [ -e "$IN/gpio-sim" ]; then
-    echo "HIL: gpio-sim available (not exercised by this harness yet)" >"$OUT/gpio.txt"
+    echo "gpio-sim is available but not exercised by this harness yet" >"$OUT/gpio.txt"
 else
-    echo "HIL: the kernel package ships neither gpio-sim nor gpio-mockup (CONFIG_GPIO_SIM/CONFIG_GPIO_MOCKUP unset): gpio mode not tested in the guest" >"$OUT/gpio.txt"
+    echo "not run: the kernel package ships neither gpio-sim nor gpio-mockup (CONFIG_GPIO_SIM and CONFIG_GPIO_MOCKUP unset); gpio mode is covered by unit tests only" >"$OUT/gpio.txt"
 fi
 cat "$OUT/gpio.txt"
 echo "HIL: scenarios done"

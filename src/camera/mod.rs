@@ -31,6 +31,7 @@
 //! | `max_skew_ms` | free-run: largest spread of the timestamps in one set; gpio: a frame may precede its pulse by this much |
 //! | `deadline_ms` | how long after a set's reference time the assembler waits for the missing cameras |
 //! | `on_missing` | `"degraded"`: emit the set without the missing cameras; `"drop"`: discard it |
+//! | `frame_timeout_ms` | a camera silent this long is closed and reopened (with backoff) |
 
 pub mod assemble;
 pub mod output;
@@ -89,6 +90,9 @@ pub struct TriggerConfig {
     /// time, milliseconds.
     pub deadline_ms: f64,
     pub on_missing: OnMissing,
+    /// A camera silent this long is closed and reopened, milliseconds
+    /// (several frame periods: a slow or paused source is not a lost one).
+    pub frame_timeout_ms: f64,
 }
 
 impl Default for TriggerConfig {
@@ -102,6 +106,7 @@ impl Default for TriggerConfig {
             max_skew_ms: 10.0,
             deadline_ms: 100.0,
             on_missing: OnMissing::Degraded,
+            frame_timeout_ms: 1000.0,
         }
     }
 }
@@ -126,6 +131,15 @@ impl TriggerConfig {
                     "expected a deadline in [max_skew_ms = {}, 10000] ms",
                     self.max_skew_ms
                 ),
+            );
+        }
+        if !(self.frame_timeout_ms.is_finite()
+            && self.frame_timeout_ms >= 10.0
+            && self.frame_timeout_ms <= 60_000.0)
+        {
+            return err(
+                "frame_timeout_ms",
+                "expected a timeout in [10, 60000] ms".into(),
             );
         }
         if self.mode == TriggerMode::Gpio {

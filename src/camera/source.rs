@@ -37,7 +37,7 @@ use crossbeam_channel::{bounded, Receiver, RecvTimeoutError, Sender, TrySendErro
 
 use super::assemble::{Assembler, AssemblyStats, Frame};
 use super::trigger::Trigger;
-use super::v4l2::V4l2Camera;
+use super::v4l2::{CaptureError, V4l2Camera};
 use super::{monotonic_ns, TriggerConfig, TriggerMode};
 use crate::config::CameraConfig;
 use crate::pipeline::{FrameSet, FrameSource, SourceError};
@@ -50,6 +50,16 @@ pub struct CaptureOptions {
     pub frame_timeout: Duration,
     pub backoff_initial: Duration,
     pub backoff_max: Duration,
+}
+
+impl CaptureOptions {
+    /// The defaults with the `[trigger]` table's frame timeout.
+    pub fn from_trigger(t: &TriggerConfig) -> Self {
+        Self {
+            frame_timeout: Duration::from_secs_f64(t.frame_timeout_ms.max(1.0) * 1e-3),
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for CaptureOptions {
@@ -423,7 +433,7 @@ fn camera_thread(
                 .take()
                 .or_else(|| returns.try_recv().ok())
                 .unwrap_or_else(|| GrayImage::new(w, h));
-            let got = catch_unwind(AssertUnwindSafe(|| cam.capture(&mut img)));
+            let got = catch_unwind(AssertUnwindSafe(|| cam.capture(&mut img, stop)));
             match got {
                 Ok(Ok(meta)) => {
                     c.captured.fetch_add(1, Ordering::Relaxed);
@@ -448,6 +458,10 @@ fn camera_thread(
                         Err(TrySendError::Full(_)) => {}
                         Err(TrySendError::Disconnected(_)) => break None,
                     }
+                }
+                Ok(Err(CaptureError::Stopped { .. })) => {
+                    spare = Some(img);
+                    break None;
                 }
                 Ok(Err(e)) if !e.needs_reopen() => {
                     c.short_frames.fetch_add(1, Ordering::Relaxed);

@@ -4,11 +4,13 @@
 //!
 //! # Protocol
 //! `open` -> `VIDIOC_QUERYCAP` (capture + streaming required) ->
-//! `VIDIOC_S_FMT` (`GREY` or `YUYV` at the configured size; the driver's
+//! `VIDIOC_G_FMT`, and `VIDIOC_S_FMT` unless the device is already in the
+//! wanted format (`GREY` or `YUYV` at the configured size; the driver's
 //! answer is checked, not trusted) -> `VIDIOC_S_PARM` (frame rate; drivers
 //! may ignore it) -> `VIDIOC_REQBUFS` (>= [`MIN_BUFFERS`] mmap buffers) ->
-//! per frame: `poll` (bounded by the frame timeout) -> `VIDIOC_DQBUF` ->
-//! copy out -> `VIDIOC_QBUF` (on the next call).
+//! `VIDIOC_QBUF` x 4, `VIDIOC_STREAMON` -> per frame: `poll` in 100 ms
+//! slices (bounded by the frame timeout, interrupted by the stop flag) ->
+//! `VIDIOC_DQBUF` -> copy out -> `VIDIOC_QBUF` (on the next call).
 //!
 //! # Frames
 //! - The crate hands back the whole mapped buffer: a frame is sliced to the
@@ -24,7 +26,8 @@
 
 use std::io;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use v4l::buffer::{Flags, Type};
 use v4l::io::mmap::Stream;
@@ -35,8 +38,12 @@ use v4l::{Device, Format, FourCC};
 use crate::config::{CameraConfig, PixelFormat};
 use crate::track::GrayImage;
 
-/// Fewest mmap buffers requested (the driver may grant more).
+/// Mmap buffers requested and queued (a driver granting more leaves the
+/// extra ones idle).
 pub const MIN_BUFFERS: u32 = 4;
+
+/// Longest single poll: the stop flag is checked between polls.
+pub const POLL_SLICE: Duration = Duration::from_millis(100);
 
 /// Why capture failed. Every variant names the device.
 #[derive(Debug, thiserror::Error)]
@@ -58,6 +65,8 @@ pub enum CaptureError {
     },
     #[error("{device}: no frame within {timeout_ms} ms")]
     Timeout { device: PathBuf, timeout_ms: u64 },
+    #[error("{device}: capture stopped")]
+    Stopped { device: PathBuf },
     #[error("{device}: short frame: {got} bytes, expected {expected}")]
     ShortFrame {
         device: PathBuf,
@@ -258,9 +267,14 @@ impl V4l2Camera {
             });
         }
         let want = fourcc(format);
-        let got = dev
-            .set_format(&Format::new(width, height, want))
-            .map_err(io_err("VIDIOC_S_FMT"))?;
+        // A device already in the wanted format is left alone: v4l2loopback
+        // refuses S_FMT on its capture side (EBUSY) once a writer fixed it.
+        let got = match dev.format() {
+            Ok(f) if f.width == width && f.height == height && f.fourcc == want => f,
+            _ => dev
+                .set_format(&Format::new(width, height, want))
+                .map_err(io_err("VIDIOC_S_FMT"))?,
+        };
         if got.width != width || got.height != height || got.fourcc != want {
             return Err(CaptureError::Unsupported {
                 device: dp(),
@@ -292,7 +306,15 @@ impl V4l2Camera {
         }
         let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, MIN_BUFFERS)
             .map_err(io_err("VIDIOC_REQBUFS/mmap"))?;
-        stream.set_timeout(timeout);
+        // Buffers 1.. are queued and the stream started here; the crate's
+        // `next` queues buffer 0 (its current index) on the first call. The
+        // waits are ours ([`Self::capture`]): short polls, so a stop request
+        // is seen within [`POLL_SLICE`].
+        for i in 1..MIN_BUFFERS as usize {
+            CaptureStream::queue(&mut stream, i).map_err(io_err("VIDIOC_QBUF"))?;
+        }
+        v4l::io::traits::Stream::start(&mut stream).map_err(io_err("VIDIOC_STREAMON"))?;
+        stream.set_timeout(POLL_SLICE);
         Ok(Self {
             device: dp(),
             width: width as usize,
@@ -333,25 +355,50 @@ impl V4l2Camera {
         self.seq.dropped
     }
 
-    /// Waits (bounded) for the next frame and writes it into `dst` as mono8
-    /// (`dst` is resized only if its size differs: reuse it).
-    pub fn capture(&mut self, dst: &mut GrayImage) -> Result<FrameMeta, CaptureError> {
-        let (buf, meta) = match CaptureStream::next(&mut self.stream) {
-            Ok(x) => x,
-            Err(e) if e.kind() == io::ErrorKind::TimedOut => {
+    /// Waits (bounded by the frame timeout, and returning
+    /// [`CaptureError::Stopped`] soon after `stop` is set) for the next frame
+    /// and writes it into `dst` as mono8 (`dst` is resized only if its size
+    /// differs: reuse it).
+    pub fn capture(
+        &mut self,
+        dst: &mut GrayImage,
+        stop: &AtomicBool,
+    ) -> Result<FrameMeta, CaptureError> {
+        let started = Instant::now();
+        let slice_ms = POLL_SLICE.as_millis() as i32;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Err(CaptureError::Stopped {
+                    device: self.device.clone(),
+                });
+            }
+            match self.stream.handle().poll(libc::POLLIN, slice_ms) {
+                Ok(0) => {}
+                Ok(_) => break,
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                Err(source) => {
+                    return Err(CaptureError::Io {
+                        device: self.device.clone(),
+                        what: "poll",
+                        source,
+                    })
+                }
+            }
+            if started.elapsed() >= self.timeout {
                 return Err(CaptureError::Timeout {
                     device: self.device.clone(),
                     timeout_ms: self.timeout.as_millis() as u64,
-                })
+                });
             }
-            Err(source) => {
-                return Err(CaptureError::Io {
-                    device: self.device.clone(),
-                    what: "VIDIOC_DQBUF",
-                    source,
-                })
+        }
+        // Ready: `next` re-queues the previous buffer and dequeues this one.
+        let (buf, meta) = CaptureStream::next(&mut self.stream).map_err(|source| {
+            CaptureError::Io {
+                device: self.device.clone(),
+                what: "VIDIOC_DQBUF",
+                source,
             }
-        };
+        })?;
         let now = super::monotonic_ns();
         let used = (meta.bytesused as usize).min(buf.len());
         let data = &buf[..used];

@@ -13,6 +13,12 @@
 //! written late, so a slow machine keeps the recorded timing. Feeders given
 //! the same `--start-ns` play in step; one started later (or restarted)
 //! joins the others at the frame that is due.
+//!
+//! # Outages (fault injection for tests)
+//! `--outage CAM:FROM:TO` closes camera `CAM`'s device from `FROM` to `TO`
+//! seconds after the start and reopens it then, as a camera (or its
+//! feeder) that vanishes and comes back; the report gives the actual close
+//! and reopen times on `CLOCK_MONOTONIC`, the time base of the captures.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -50,9 +56,41 @@ pub struct FeedArgs {
     /// Stop after this many seconds.
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Close camera CAM's device from FROM to TO seconds after the start
+    /// (`CAM:FROM:TO`, repeatable): a camera that vanishes and comes back.
+    #[arg(long, value_parser = parse_outage)]
+    pub outage: Vec<Outage>,
     /// Print a JSON summary as the last line of stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `--outage CAM:FROM:TO`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Outage {
+    pub camera: usize,
+    pub from_s: f64,
+    pub to_s: f64,
+}
+
+/// Parses `CAM:FROM:TO` (camera index, seconds after the start).
+pub fn parse_outage(text: &str) -> Result<Outage, String> {
+    let bad = || format!("`{text}`: expected CAM:FROM:TO, e.g. 1:8:14 (camera, seconds)");
+    let f: Vec<&str> = text.split(':').collect();
+    let [cam, from, to] = f.as_slice() else {
+        return Err(bad());
+    };
+    let camera = cam.trim().parse().map_err(|_| bad())?;
+    let from_s: f64 = from.trim().parse().map_err(|_| bad())?;
+    let to_s: f64 = to.trim().parse().map_err(|_| bad())?;
+    if !(from_s.is_finite() && to_s.is_finite() && from_s >= 0.0 && to_s > from_s) {
+        return Err(bad());
+    }
+    Ok(Outage {
+        camera,
+        from_s,
+        to_s,
+    })
 }
 
 /// What a feed wrote.
@@ -71,6 +109,8 @@ pub struct FeedReport {
     pub t0_ns: u64,
     pub loop_len_ns: u64,
     pub rate: f64,
+    /// `(camera, closed_ns, reopened_ns)` of each outage that happened.
+    pub outages: Vec<(usize, u64, Option<u64>)>,
 }
 
 impl FeedReport {
@@ -85,6 +125,13 @@ impl FeedReport {
             "t0_ns": self.t0_ns,
             "loop_len_ns": self.loop_len_ns,
             "rate": self.rate,
+            "outages": self.outages.iter().map(|&(camera, closed_ns, reopened_ns)| {
+                serde_json::json!({
+                    "camera": camera,
+                    "closed_ns": closed_ns,
+                    "reopened_ns": reopened_ns,
+                })
+            }).collect::<Vec<_>>(),
         })
     }
 }
@@ -116,6 +163,13 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
         .into());
     }
     let active: Vec<bool> = args.devices.iter().map(|d| d.trim() != "-").collect();
+    if let Some(o) = args
+        .outage
+        .iter()
+        .find(|o| !active.get(o.camera).copied().unwrap_or(false))
+    {
+        return Err(format!("--outage: camera {} is not fed", o.camera).into());
+    }
     if !active.iter().any(|&a| a) {
         return Err("--devices: every camera is skipped (`-`)".into());
     }
@@ -195,6 +249,13 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
         t0_ns: t0,
         loop_len_ns: loop_len,
         rate: args.rate,
+        outages: Vec::new(),
+    };
+    let outage_ns = |o: &Outage| {
+        (
+            start_ns + (o.from_s * 1e9) as u64,
+            start_ns + (o.to_s * 1e9) as u64,
+        )
     };
     // A feeder started after `start_ns` (a restart) joins at the current loop.
     let now = monotonic_ns();
@@ -226,7 +287,31 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
                     break 'outer;
                 }
             }
+            let now = monotonic_ns();
             for (k, out) in outputs.iter_mut().enumerate() {
+                if !active[k] {
+                    continue;
+                }
+                let down = args.outage.iter().any(|o| {
+                    let (a, b) = outage_ns(o);
+                    o.camera == k && (a..b).contains(&now)
+                });
+                if down {
+                    if out.take().is_some() {
+                        eprintln!("spherevo feed: camera {k}: outage, device closed");
+                        report.outages.push((k, monotonic_ns(), None));
+                    }
+                    continue;
+                }
+                if out.is_none() {
+                    let c = &rig.cameras[k];
+                    let dev = std::path::Path::new(args.devices[k].trim());
+                    *out = Some(V4l2Output::open(dev, c.width, c.height)?);
+                    if let Some(o) = report.outages.iter_mut().rev().find(|o| o.0 == k) {
+                        o.2 = Some(monotonic_ns());
+                    }
+                    eprintln!("spherevo feed: camera {k}: device reopened");
+                }
                 if let Some(out) = out {
                     out.write_frame(frames[i][k].view())?;
                     report.written[k] += 1;
@@ -269,6 +354,21 @@ mod tests {
     }
 
     #[test]
+    fn outages_parse_and_reject_garbage() {
+        assert_eq!(
+            parse_outage("1:8:14.5"),
+            Ok(Outage {
+                camera: 1,
+                from_s: 8.0,
+                to_s: 14.5
+            })
+        );
+        for bad in ["1:8", "x:1:2", "1:5:4", "1:-1:2", "1:2:nan", ""] {
+            assert!(parse_outage(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
     fn errors_name_the_bag_and_the_flag() {
         let args = FeedArgs {
             bag: PathBuf::from("/nonexistent/flight.mcap"),
@@ -277,6 +377,7 @@ mod tests {
             rate: 1.0,
             start_ns: None,
             duration: None,
+            outage: vec![],
             json: false,
         };
         let e = run(&args).unwrap_err().to_string();

@@ -45,8 +45,12 @@ pub fn run(args: &RecordArgs) -> Result<serde_json::Value, CliError> {
         cameras: cfg.cameras.clone(),
     };
     let mut writer = BagWriter::create(&args.out, &rig)?;
-    let mut source = CameraSource::start(&cfg.cameras, &cfg.trigger, CaptureOptions::default())
-        .map_err(|e| format!("{}: {e}", args.config.display()))?;
+    let mut source = CameraSource::start(
+        &cfg.cameras,
+        &cfg.trigger,
+        CaptureOptions::from_trigger(&cfg.trigger),
+    )
+    .map_err(|e| format!("{}: {e}", args.config.display()))?;
     let stop = source.stop_handle();
     for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(sig, stop.clone())
@@ -65,7 +69,7 @@ pub fn run(args: &RecordArgs) -> Result<serde_json::Value, CliError> {
     let mut written = 0u64;
     let mut incomplete = 0u64;
     let mut error: Option<CliError> = None;
-    while args.frames.is_none_or(|n| written < n) {
+    while args.frames.map_or(true, |n| written < n) {
         let Some(next) = source.next_frame_set() else {
             break;
         };

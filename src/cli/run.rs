@@ -127,8 +127,12 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         None => None,
     };
     let mut counter = StatusCounter::default();
-    let mut source = CameraSource::start(&cfg.cameras, &cfg.trigger, CaptureOptions::default())
-        .map_err(|e| format!("{}: {e}", args.config.display()))?;
+    let mut source = CameraSource::start(
+        &cfg.cameras,
+        &cfg.trigger,
+        CaptureOptions::from_trigger(&cfg.trigger),
+    )
+    .map_err(|e| format!("{}: {e}", args.config.display()))?;
 
     // One flag for the signals and the timer; a watcher forwards it to the
     // pipeline and the cameras (both loops check their own flag).

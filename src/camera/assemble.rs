@@ -233,7 +233,7 @@ impl Assembler {
             }
             let slots = &slots[..n];
             let matched = slots.iter().filter(|&&s| s == Slot::Matched).count();
-            let pending = slots.iter().any(|&s| s == Slot::Pending);
+            let pending = slots.contains(&Slot::Pending);
             let timed_out = now_ns > r.saturating_add(self.deadline_ns);
             if pending && !timed_out {
                 return None;

@@ -392,13 +392,12 @@ impl V4l2Camera {
             }
         }
         // Ready: `next` re-queues the previous buffer and dequeues this one.
-        let (buf, meta) = CaptureStream::next(&mut self.stream).map_err(|source| {
-            CaptureError::Io {
+        let (buf, meta) =
+            CaptureStream::next(&mut self.stream).map_err(|source| CaptureError::Io {
                 device: self.device.clone(),
                 what: "VIDIOC_DQBUF",
                 source,
-            }
-        })?;
+            })?;
         let now = super::monotonic_ns();
         let used = (meta.bytesused as usize).min(buf.len());
         let data = &buf[..used];

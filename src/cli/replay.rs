@@ -8,6 +8,11 @@
 //! tracker, odometry, threads); its `[[cameras]]` blocks are only compared
 //! with the source's rig (a mismatch is a warning).
 //!
+//! `--realtime` runs through the service machinery the daemon uses
+//! (`crate::service`): `[threads]` pinning and priorities, one health line
+//! per second on stderr, SIGTERM/SIGINT stop the replay with the sinks
+//! flushed and the partial report printed.
+//!
 //! Output: a short human summary (ATE, path length, rate, resets, drops,
 //! latency), `--tum`/`--tum-gt` trajectories, `--plot` a top and side view of
 //! both trajectories (SVG), and with `--json` DESIGN.md's replay object as
@@ -168,10 +173,9 @@ fn run_source(
     } else {
         Mode::Offline
     };
-    let mut pipeline = PipelineBuilder::from_config(cfg, rig)
+    let builder = PipelineBuilder::from_config(cfg, rig)
         .mode(mode)
-        .pace_source(args.realtime)
-        .build()?;
+        .pace_source(args.realtime);
     let mut tum = match &args.tum {
         Some(p) => Some(
             TumFileSink::create(p).map_err(|e| format!("{}: cannot create: {e}", p.display()))?,
@@ -184,9 +188,20 @@ fn run_source(
     if let Some(t) = tum.as_mut() {
         sinks.push(t);
     }
-    let result = pipeline.run(source, &mut sinks);
+    let result: Result<ReplayReport, CliError> = if args.realtime {
+        crate::service::logging::init("info");
+        match crate::service::Service::builder().pipeline(builder).build() {
+            Ok(mut service) => service.run(source, &mut sinks).map_err(Into::into),
+            Err(e) => Err(e.into()),
+        }
+    } else {
+        builder
+            .build()
+            .and_then(|mut p| p.run(source, &mut sinks))
+            .map_err(Into::into)
+    };
     bar.finish_and_clear();
-    Ok(result?)
+    result
 }
 
 /// The human summary printed before the JSON line.

@@ -1,16 +1,23 @@
 //! `spherevo run --config FILE`: the daemon. The configured V4L2 cameras
 //! ([`CameraSource`], assembled by `[trigger]`) feed the pipeline in
-//! realtime mode (late work is dropped, never queued); poses go to the
-//! configured sinks.
+//! realtime mode (late work is dropped, never queued) under the service
+//! ([`crate::service`]: thread pinning/priorities, health lines, systemd
+//! READY/WATCHDOG/STOPPING, SIGTERM/SIGINT); poses go to the sinks.
+//!
+//! Publishers (iceoryx2 `spherevo/pose`, MAVLink) are added to the sink
+//! list in [`run`] once the publishing module is part of the crate (the seam
+//! is marked there).
 //!
 //! Sinks: `--tum FILE` (TUM trajectory) and `--pose-log FILE` (one CSV line
 //! per pose: time, sequence, status bits, cameras used, inliers, position;
 //! what the field log and the HIL checks read).
 //!
-//! Stops cleanly on SIGTERM/SIGINT (or after `--duration`): the stop flags
-//! of the pipeline and of the cameras are set from the signal handler, the
-//! camera threads close their devices, the sinks are flushed, and a summary
-//! (with `--json`, one JSON object as the last stdout line) is printed.
+//! Stops cleanly on SIGTERM/SIGINT (or after `--duration`): the service
+//! sets the pipeline's stop flag, a watcher forwards it to the cameras
+//! (whose source may be waiting for frames), the camera threads close
+//! their devices within one poll slice, the sinks are flushed, and a
+//! summary (with `--json`, one JSON object as the last stdout line) is
+//! printed.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -27,6 +34,7 @@ use crate::config::{Config, Rig};
 use crate::pipeline::{
     Mode, PipelineBuilder, PoseEstimate, PoseSink, PoseStatus, SinkError, TumFileSink,
 };
+use crate::service::Service;
 
 #[derive(Args, Debug, Clone)]
 pub struct RunArgs {
@@ -113,11 +121,12 @@ impl PoseSink for StatusCounter {
 pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
     let cfg = Config::load(&args.config)?;
     let rig = Rig::from_cameras(&cfg.cameras);
-    let mut pipeline = PipelineBuilder::from_config(&cfg, &rig)
+    crate::service::logging::init("info");
+    let builder = PipelineBuilder::from_config(&cfg, &rig)
         .mode(Mode::Realtime)
         .record_trajectory(false)
-        .monotonic_clock(monotonic_ns)
-        .build()?;
+        .monotonic_clock(monotonic_ns);
+    let mut service = Service::builder().pipeline(builder).build()?;
     let mut tum = match &args.tum {
         Some(p) => Some(TumFileSink::create(p).map_err(|e| format!("{}: {e}", p.display()))?),
         None => None,
@@ -134,35 +143,33 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
     )
     .map_err(|e| format!("{}: {e}", args.config.display()))?;
 
-    // One flag for the signals and the timer; a watcher forwards it to the
-    // pipeline and the cameras (both loops check their own flag).
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, stop.clone())
-            .map_err(|e| format!("cannot install the signal handler: {e}"))?;
-    }
+    // The service stops the pipeline (signals); the camera source may be
+    // waiting for frames, so a watcher forwards the stop to it, and ends
+    // the run after `--duration`.
     let done = Arc::new(AtomicBool::new(false));
     let watcher = {
-        let (stop, done) = (stop.clone(), done.clone());
-        let (p_stop, s_stop) = (pipeline.stop_handle(), source.stop_handle());
+        let done = done.clone();
+        let (p_stop, s_stop) = (service.stop_handle(), source.stop_handle());
         let end = args
             .duration
             .map(|d| Instant::now() + Duration::from_secs_f64(d.max(0.0)));
         std::thread::spawn(move || {
             while !done.load(Ordering::Relaxed) {
-                if stop.load(Ordering::Relaxed) || end.is_some_and(|e| Instant::now() >= e) {
-                    p_stop.store(true, Ordering::Relaxed);
-                    s_stop.store(true, Ordering::Relaxed);
+                if end.is_some_and(|e| Instant::now() >= e) {
+                    p_stop.store(true, Ordering::SeqCst);
+                }
+                if p_stop.load(Ordering::SeqCst) {
+                    s_stop.store(true, Ordering::SeqCst);
                     return;
                 }
                 std::thread::sleep(Duration::from_millis(10));
             }
         })
     };
-    eprintln!(
-        "spherevo run: {} cameras, trigger {:?}",
-        cfg.cameras.len(),
-        cfg.trigger.mode
+    tracing::info!(
+        cameras = cfg.cameras.len(),
+        trigger = ?cfg.trigger.mode,
+        "spherevo run: starting"
     );
     let started = Instant::now();
     let result = {
@@ -173,7 +180,9 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         if let Some(l) = pose_log.as_mut() {
             sinks.push(l);
         }
-        pipeline.run(&mut source, &mut sinks)
+        // Seam: the iceoryx2 and MAVLink publishers (`[publish.ipc]`,
+        // `[publish.mavlink]`) join `sinks` here.
+        service.run(&mut source, &mut sinks)
     };
     let stopping = Instant::now();
     source.shutdown();

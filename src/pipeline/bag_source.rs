@@ -71,11 +71,16 @@ mod tests {
     use crate::track::GrayImage;
     use nalgebra::Isometry3;
 
+    /// The built-in rig with 32 x 24 images (principal points moved inside).
     fn tiny_rig() -> RigConfig {
-        let text = crate::config::BUILTIN_UAV_RIG
-            .replace("width = 640", "width = 32")
-            .replace("height = 480", "height = 24");
-        RigConfig::from_toml_str(&text, Path::new("tiny.toml")).unwrap()
+        let mut rig = RigConfig::builtin_uav();
+        for c in &mut rig.cameras {
+            c.width = 32;
+            c.height = 24;
+            c.cx = 16.0;
+            c.cy = 12.0;
+        }
+        rig
     }
 
     #[test]

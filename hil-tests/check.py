@@ -280,6 +280,17 @@ def main():
         f"{sp['frame_sets_per_s']:.2f} frame sets/s; feed rate factor {rate} (bag: 10 fps)" if sp else "guest speed test: no result")
     nominal(out, args, gt)
     lost(out, args)
+    mav = os.path.join(out, "mavlink.jsonl")
+    counts = {}
+    if os.path.exists(mav):
+        for line in open(mav, errors="replace"):
+            try:
+                t = json.loads(line).get("mavpackettype", "?")
+            except ValueError:
+                continue
+            counts[t] = counts.get(t, 0) + 1
+    say(f"MAVLink on the guest's ttyS1 (pymavlink on the host): {counts or 'no messages'}"
+        + ("" if counts else " (the daemon has no MAVLink publisher in this build)"))
     say("scenario 3 gpio: " + (open(os.path.join(out, "gpio.txt")).read().strip() if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"))
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
     with open(os.path.join(out, "summary.txt"), "w") as f:

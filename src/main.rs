@@ -26,6 +26,12 @@ enum Command {
     Replay(spherevo::cli::replay::ReplayArgs),
     /// Renders a synthetic flight into a bag or a folder of PNGs.
     Sim(spherevo::cli::sim::SimArgs),
+    /// Writes a bag's frames into V4L2 output devices (v4l2loopback) at the recorded pace.
+    Feed(spherevo::cli::feed::FeedArgs),
+    /// Records the cameras into a bag.
+    Record(spherevo::cli::record::RecordArgs),
+    /// The daemon: V4L2 cameras, trigger, pipeline, publishers.
+    Run(spherevo::cli::run::RunArgs),
     /// Reproduces a figure of the paper on simulated data.
     Experiment {
         /// calib-accuracy, calib-measurements, calib-rotation-variation,
@@ -78,6 +84,18 @@ fn run(cli: Cli) -> Result<(), spherevo::cli::CliError> {
         }
         Command::Sim(args) => {
             spherevo::cli::sim::run(&args)?;
+            Ok(())
+        }
+        Command::Feed(args) => {
+            spherevo::cli::feed::run(&args)?;
+            Ok(())
+        }
+        Command::Record(args) => {
+            spherevo::cli::record::run(&args)?;
+            Ok(())
+        }
+        Command::Run(args) => {
+            spherevo::cli::run::run(&args)?;
             Ok(())
         }
         Command::Experiment {

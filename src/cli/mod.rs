@@ -7,8 +7,11 @@
 //! Errors are returned as data ([`CliError`]) and printed once by `main`,
 //! which exits non-zero.
 
+pub mod feed;
 pub mod plot;
+pub mod record;
 pub mod replay;
+pub mod run;
 pub mod sim;
 
 /// An error of a subcommand; its message names the file, key or device.

@@ -188,6 +188,8 @@ pub struct Config {
     pub threads: crate::pipeline::ThreadsConfig,
     #[serde(default)]
     pub publish: crate::publish::PublishConfig,
+    #[serde(default)]
+    pub trigger: crate::camera::TriggerConfig,
 }
 
 /// Parses TOML text into `T`, reporting the key path of any error.
@@ -258,6 +260,7 @@ impl Config {
             odometry: Default::default(),
             threads: Default::default(),
             publish: Default::default(),
+            trigger: Default::default(),
         }
     }
 
@@ -297,6 +300,13 @@ impl Config {
             ));
         }
         self.publish
+            .validate()
+            .map_err(|(key, message)| ConfigError {
+                file: file.to_path_buf(),
+                key,
+                message,
+            })?;
+        self.trigger
             .validate()
             .map_err(|(key, message)| ConfigError {
                 file: file.to_path_buf(),

@@ -1,0 +1,105 @@
+# Scenarios inside the guest (run by /init from the host share at /mnt).
+# Results go to /mnt/out; hil-tests/check.py judges them on the host. Every
+# command is bounded by `timeout`, so the guest always reaches poweroff.
+#
+# Event times in $OUT/events.txt (`name t_ns`) come from /proc/uptime and are
+# only compared with each other; times compared with poses come from the
+# feeder's JSON report (CLOCK_MONOTONIC, the captures' time base).
+set -u
+OUT=/mnt/out
+IN=/mnt/in
+BAG=/in/flight.mcap
+CFG=$IN/hil.toml
+DUR=${HIL_SCENARIO_S:-45}
+DEVICES=/dev/video0,/dev/video1,/dev/video2
+now_ns() { awk '{printf "%.0f\n", $1 * 1000000000}' /proc/uptime; }
+event() { echo "$1 $(now_ns)" >>"$OUT/events.txt"; echo "HIL-EVENT $1"; }
+: >"$OUT/events.txt"
+ls -l /dev/video* 2>&1
+cat /sys/devices/virtual/video4linux/video*/name 2>&1
+echo "HIL: nproc=$(nproc) mem=$(awk '/MemTotal/ {print $2}' /proc/meminfo)kB"
+
+# ---- speed of this guest: the pipeline offline on 12 frame sets ----
+timeout 120 spherevo replay /in/small.mcap --config "$CFG" --json >"$OUT/speed.log" 2>&1
+FPS=$(tail -n 1 "$OUT/speed.log" | sed -n 's/.*"frame_sets_per_s":\([0-9.]*\).*/\1/p')
+# Feed at a rate the daemon can nearly keep up with (the bag is 10 fps),
+# unless the host fixed it.
+if [ -f "$IN/rate" ]; then RATE=$(cat "$IN/rate"); else
+    RATE=$(awk -v f="${FPS:-1}" 'BEGIN { r = 0.7 * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
+fi
+echo "$RATE" >"$OUT/rate"
+echo "HIL: guest pipeline speed ${FPS:-?} frame sets/s offline; feed rate $RATE"
+
+# feed LOG ARGS...: starts a feeder of all three cameras and waits (bounded)
+# until it has loaded the bag and started playing.
+feed() {
+    logf=$1
+    shift
+    timeout 200 spherevo feed "$BAG" --devices "$DEVICES" --rate "$RATE" --json "$@" \
+        >"$logf" 2>&1 &
+    feeder=$!
+    i=0
+    while ! grep -q "start_ns=" "$logf" 2>/dev/null && [ $i -lt 600 ]; do
+        usleep 200000
+        i=$((i + 1))
+    done
+    event "feeder-playing-$(basename "$logf" .log)"
+}
+
+# stop_run PID NAME: SIGTERM, wait (bounded) and note how long it took.
+stop_run() {
+    event "$2-sigterm"
+    kill -TERM "$1" 2>/dev/null
+    i=0
+    while kill -0 "$1" 2>/dev/null && [ $i -lt 100 ]; do usleep 50000; i=$((i + 1)); done
+    event "$2-exited"
+    kill -KILL "$1" 2>/dev/null
+    wait "$1"
+    echo "HIL: $2 exit status $?"
+    ls -A /dev/shm >"$OUT/$2-shm-after.txt"
+}
+
+# ---- capture: feed the three loopback devices, `spherevo record` the captures ----
+echo "HIL-SCENARIO capture"
+feed "$OUT/feed-capture.log" --loop --duration 60
+timeout 60 spherevo record --config "$CFG" --out /tmp/rec.mcap --duration 12 --json \
+    >"$OUT/record.log" 2>&1
+echo "HIL: record status $?"
+kill -TERM "$feeder" 2>/dev/null
+wait "$feeder"
+echo "HIL: feed status $?"
+cp /tmp/rec.mcap "$OUT/rec.mcap" 2>/dev/null
+rm -f /tmp/rec.mcap
+
+# ---- 1 nominal (+ 4 SIGTERM): the bag played once, `spherevo run` on the captures ----
+echo "HIL-SCENARIO nominal"
+timeout 200 spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
+    --pose-log "$OUT/nominal-poses.csv" --json >"$OUT/run-nominal.log" 2>&1 &
+run=$!
+feed "$OUT/feed-nominal.log" --duration "$DUR"
+wait "$feeder"
+event nominal-feeder-done
+sleep 2
+stop_run "$run" nominal
+
+# ---- 2 one camera lost mid-run (its device closed), then back ----
+echo "HIL-SCENARIO camera-lost"
+OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR * 2 / 3))")
+timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
+    --pose-log "$OUT/lost-poses.csv" --json >"$OUT/run-lost.log" 2>&1 &
+run=$!
+feed "$OUT/feed-lost.log" --duration "$DUR" --outage "$OUTAGE"
+wait "$feeder"
+event lost-feeder-done
+sleep 2
+stop_run "$run" lost
+
+# ---- 3 GPIO trigger: needs gpio-sim (or gpio-mockup) in the kernel ----
+echo "HIL-SCENARIO gpio"
+if [ -e "$IN/gpio-sim" ]; then
+    echo "gpio-sim is available but not exercised by this harness yet" >"$OUT/gpio.txt"
+else
+    echo "not run: the kernel package ships neither gpio-sim nor gpio-mockup (CONFIG_GPIO_SIM and CONFIG_GPIO_MOCKUP unset); gpio mode is covered by unit tests only" >"$OUT/gpio.txt"
+fi
+cat "$OUT/gpio.txt"
+echo "HIL: scenarios done"

@@ -4,11 +4,11 @@
 //! ([`crate::service`]: thread pinning/priorities, health lines, systemd
 //! READY/WATCHDOG/STOPPING, SIGTERM/SIGINT); poses go to the sinks.
 //!
-//! Publishers (iceoryx2 `spherevo/pose`, MAVLink) are added to the sink
-//! list in [`run`] once the publishing module is part of the crate (the seam
-//! is marked there).
+//! Publishers: the iceoryx2 service `spherevo/pose` and MAVLink to the
+//! autopilot, as `[publish.ipc]` and `[publish.mavlink]` configure them
+//! ([`crate::publish::sinks`], the same ones `replay --ipc --mavlink` uses).
 //!
-//! Sinks: `--tum FILE` (TUM trajectory) and `--pose-log FILE` (one CSV line
+//! Other sinks: `--tum FILE` (TUM trajectory) and `--pose-log FILE` (one CSV line
 //! per pose: time, sequence, status bits, cameras used, inliers, position;
 //! what the field log and the HIL checks read).
 //!
@@ -171,6 +171,8 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         trigger = ?cfg.trigger.mode,
         "spherevo run: starting"
     );
+    let mut publishers = crate::publish::sinks(&cfg.publish, None, false)
+        .map_err(|e| format!("{}: {e}", args.config.display()))?;
     let started = Instant::now();
     let result = {
         let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut counter];
@@ -180,8 +182,9 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         if let Some(l) = pose_log.as_mut() {
             sinks.push(l);
         }
-        // Seam: the iceoryx2 and MAVLink publishers (`[publish.ipc]`,
-        // `[publish.mavlink]`) join `sinks` here.
+        for p in publishers.iter_mut() {
+            sinks.push(p.as_mut());
+        }
         service.run(&mut source, &mut sinks)
     };
     let stopping = Instant::now();

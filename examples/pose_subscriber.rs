@@ -32,7 +32,7 @@ fn main() {
             s => service = s.to_string(),
         }
     }
-    let sub = match IpcSubscriber::open(&service, 64) {
+    let sub = match IpcSubscriber::open(&service, 16) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("pose_subscriber: {e}");

@@ -73,7 +73,8 @@ def main() -> int:
                     help="stop S seconds after the last pose, once one was received")
     ap.add_argument("--tum", help="write the received poses as a TUM trajectory")
     ap.add_argument("--ready", help="create this file once subscribed")
-    ap.add_argument("--buffer", type=int, default=64, help="subscriber buffer (samples)")
+    ap.add_argument("--buffer", type=int, default=16,
+                    help="subscriber buffer (samples, at most the service's)")
     ap.add_argument("--quiet", action="store_true", help="do not print each pose")
     ap.add_argument("--json", action="store_true", help="print a JSON summary last")
     args = ap.parse_args()
@@ -89,9 +90,16 @@ def main() -> int:
         node.try_cleanup_dead_nodes()
     except Exception:  # noqa: BLE001 - best effort, another process may clean them
         pass
+    # Created with spherevo's [publish.ipc] defaults when this subscriber comes
+    # first, so that the publisher can open it.
     service = (
         node.service_builder(iox2.ServiceName.new(args.service))
         .publish_subscribe(RigPose)
+        .enable_safe_overflow(True)
+        .history_size(1)
+        .subscriber_max_buffer_size(max(16, args.buffer))
+        .max_subscribers(8)
+        .max_publishers(2)
         .open_or_create()
     )
     subscriber = service.subscriber_builder().buffer_size(args.buffer).create()

@@ -32,7 +32,7 @@ fn pose(k: u64) -> PoseEstimate {
             Vector3::new(0.01 * k as f64, -0.002 * k as f64, 0.05 * k as f64),
             Vector3::new(0.0, 0.003 * k as f64, 0.001),
         ),
-        status: if k % 7 == 0 {
+        status: if k.is_multiple_of(7) {
             PoseStatus::OK | PoseStatus::SCALE_UNOBSERVED
         } else {
             PoseStatus::OK

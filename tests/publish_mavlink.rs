@@ -3,7 +3,7 @@
 //! against a Python "autopilot".
 
 use std::net::UdpSocket;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -104,7 +104,7 @@ fn spawn_check(args: &[&str]) -> Child {
         .expect("python3 runs (CI installs pymavlink)")
 }
 
-fn wait_ready(path: &PathBuf) {
+fn wait_ready(path: &Path) {
     let t0 = Instant::now();
     while !path.exists() {
         assert!(

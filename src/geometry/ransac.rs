@@ -1143,7 +1143,7 @@ impl Verifier for GeneralizedVerifier {
             ) else {
                 continue;
             };
-            if best.as_ref().map_or(true, |b| r.cost < b.cost) {
+            if best.as_ref().is_none_or(|b| r.cost < b.cost) {
                 best = Some(r);
             }
         }

@@ -168,7 +168,7 @@ fn centre_of(cam_idx: &[u8], centres: &[Vector3<f64>], i: usize) -> Option<Vecto
 
 #[inline]
 fn used(mask: Option<&[bool]>, i: usize) -> bool {
-    mask.map_or(true, |m| m.get(i).copied().unwrap_or(false))
+    mask.is_none_or(|m| m.get(i).copied().unwrap_or(false))
 }
 
 /// Linear least-squares translation given the rotation (module doc). The

@@ -90,7 +90,7 @@ impl TrackerConfig {
         if self.min_features > self.max_features {
             return err("min_features", "expected at most max_features");
         }
-        if self.klt_window < 3 || self.klt_window > 63 || self.klt_window % 2 == 0 {
+        if self.klt_window < 3 || self.klt_window > 63 || self.klt_window.is_multiple_of(2) {
             return err("klt_window", "expected an odd window side in 3..=63");
         }
         if self.pyramid_levels == 0 || self.pyramid_levels > 12 {

@@ -179,8 +179,9 @@ pub struct IpcSubscriber {
 }
 
 impl IpcSubscriber {
-    /// Opens (or creates) `service` and subscribes with a buffer of
-    /// `buffer` samples.
+    /// Opens `service` (or creates it with the `[publish.ipc]` defaults, so
+    /// a publisher started later can open it) and subscribes with a buffer
+    /// of `buffer` samples (at most the service's).
     pub fn open(service: &str, buffer: usize) -> Result<Self, PublishError> {
         let ctx = |what: &str, e: &dyn std::fmt::Debug| {
             PublishError::Ipc(format!("service `{service}`: {what}: {e:?}"))
@@ -193,9 +194,15 @@ impl IpcSubscriber {
         let name: ServiceName = service
             .try_into()
             .map_err(|e| ctx("invalid service name", &e))?;
+        let d = IpcConfig::default();
         let svc = node
             .service_builder(&name)
             .publish_subscribe::<RigPose>()
+            .enable_safe_overflow(true)
+            .history_size(d.history)
+            .subscriber_max_buffer_size(d.subscriber_buffer.max(buffer))
+            .max_subscribers(d.max_subscribers)
+            .max_publishers(d.max_publishers)
             .open_or_create()
             .map_err(|e| ctx("opening", &e))?;
         // A subscriber may not ask for more than the service was made with.

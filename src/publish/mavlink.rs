@@ -690,8 +690,10 @@ mod tests {
 
     #[test]
     fn lever_arm_keeps_origin_at_start() {
-        let mut cfg = MavlinkConfig::default();
-        cfg.translation_body_rig_m = [0.2, 0.0, -0.1];
+        let cfg = MavlinkConfig {
+            translation_body_rig_m: [0.2, 0.0, -0.1],
+            ..MavlinkConfig::default()
+        };
         let f = MountFrames::from_config(&cfg).unwrap();
         let t = f.ned_body(&Isometry3::identity());
         assert!(t.translation.vector.norm() < 1e-12);

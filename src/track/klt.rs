@@ -88,7 +88,7 @@ impl Default for KltOptions {
 impl KltOptions {
     /// Checks the options.
     pub fn validate(&self) -> Result<(), TrackError> {
-        if self.window < 3 || self.window > MAX_WINDOW || self.window % 2 == 0 {
+        if self.window < 3 || self.window > MAX_WINDOW || self.window.is_multiple_of(2) {
             return Err(TrackError::InvalidOptions(
                 "window must be odd and in 3..=63",
             ));

@@ -252,7 +252,7 @@ impl BlobTexture {
 pub fn checkerboard(width: usize, height: usize, square: usize, dark: u8, light: u8) -> GrayImage {
     let s = square.max(1);
     GrayImage::from_fn(width, height, |x, y| {
-        if (x / s + y / s) % 2 == 0 {
+        if (x / s + y / s).is_multiple_of(2) {
             dark
         } else {
             light

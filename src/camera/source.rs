@@ -188,7 +188,7 @@ impl CameraSource {
         opts: CaptureOptions,
     ) -> Result<Self, SourceError> {
         for (k, c) in cameras.iter().enumerate() {
-            if c.device.as_deref().map_or(true, |d| d.trim().is_empty()) {
+            if c.device.as_deref().is_none_or(|d| d.trim().is_empty()) {
                 return Err(SourceError::Camera {
                     camera: k,
                     message: format!("camera `{}` has no `device`", c.name),

@@ -69,7 +69,7 @@ pub fn run(args: &RecordArgs) -> Result<serde_json::Value, CliError> {
     let mut written = 0u64;
     let mut incomplete = 0u64;
     let mut error: Option<CliError> = None;
-    while args.frames.map_or(true, |n| written < n) {
+    while args.frames.is_none_or(|n| written < n) {
         let Some(next) = source.next_frame_set() else {
             break;
         };

@@ -267,7 +267,7 @@ impl Service {
                     let quiet = shared.quiet_for(now, started);
                     if !stopping
                         && quiet >= STALL_WARNING
-                        && warned_at.map_or(true, |t| now.duration_since(t) >= STALL_WARNING)
+                        && warned_at.is_none_or(|t| now.duration_since(t) >= STALL_WARNING)
                     {
                         warned_at = Some(now);
                         tracing::warn!(

@@ -118,7 +118,7 @@ impl Notifier {
         }
         if self
             .last_ping
-            .map_or(true, |t| now.duration_since(t) >= interval / 2)
+            .is_none_or(|t| now.duration_since(t) >= interval / 2)
         {
             self.last_ping = Some(now);
             self.pings += 1;

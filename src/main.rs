@@ -26,6 +26,8 @@ enum Command {
     Replay(spherevo::cli::replay::ReplayArgs),
     /// Renders a synthetic flight into a bag or a folder of PNGs.
     Sim(spherevo::cli::sim::SimArgs),
+    /// Estimates every camera's rotation in the rig from motion alone.
+    Calibrate(spherevo::cli::calibrate::CalibrateArgs),
     /// Reproduces a figure of the paper on simulated data.
     Experiment {
         /// calib-accuracy, calib-measurements, calib-rotation-variation,
@@ -78,6 +80,10 @@ fn run(cli: Cli) -> Result<(), spherevo::cli::CliError> {
         }
         Command::Sim(args) => {
             spherevo::cli::sim::run(&args)?;
+            Ok(())
+        }
+        Command::Calibrate(args) => {
+            spherevo::cli::calibrate::run(&args)?;
             Ok(())
         }
         Command::Experiment {

@@ -7,6 +7,7 @@
 //! Errors are returned as data ([`CliError`]) and printed once by `main`,
 //! which exits non-zero.
 
+pub mod calibrate;
 pub mod plot;
 pub mod replay;
 pub mod sim;

@@ -17,7 +17,7 @@ use spherevo::geometry::rotation_angle_between_deg;
 
 /// Frame sets of the shared bag (about 3 s of the built-in flight, seed 2).
 const FRAMES: u32 = 100;
-/// Bound on the rotation error, degrees: measured 0.8-0.9 deg on this bag
+/// Bound on the rotation error, degrees: measured 0.72 (side), 0.80 (rear) on this bag
 /// (the flight's rotation axes stay within ~25 deg of the vertical over 3 s,
 /// so the rotation about it is the weakest; the paper's Fig. 3 needs < 2).
 const MAX_ERROR_DEG: f64 = 1.5;

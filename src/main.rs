@@ -32,6 +32,8 @@ enum Command {
     Record(spherevo::cli::record::RecordArgs),
     /// The daemon: V4L2 cameras, trigger, pipeline, publishers.
     Run(spherevo::cli::run::RunArgs),
+    /// Estimates every camera's rotation in the rig from motion alone.
+    Calibrate(spherevo::cli::calibrate::CalibrateArgs),
     /// Reproduces a figure of the paper on simulated data.
     Experiment {
         /// calib-accuracy, calib-measurements, calib-rotation-variation,
@@ -96,6 +98,10 @@ fn run(cli: Cli) -> Result<(), spherevo::cli::CliError> {
         }
         Command::Run(args) => {
             spherevo::cli::run::run(&args)?;
+            Ok(())
+        }
+        Command::Calibrate(args) => {
+            spherevo::cli::calibrate::run(&args)?;
             Ok(())
         }
         Command::Experiment {

@@ -7,7 +7,9 @@
 //! One bag is rendered per test binary and shared (rendering dominates).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+
+mod common;
+use common::{ok, spherevo, temp_dir};
 use std::sync::OnceLock;
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -21,27 +23,6 @@ const FRAMES: u32 = 100;
 /// (the flight's rotation axes stay within ~25 deg of the vertical over 3 s,
 /// so the rotation about it is the weakest; the paper's Fig. 3 needs < 2).
 const MAX_ERROR_DEG: f64 = 1.5;
-
-fn spherevo() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_spherevo"))
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("spherevo-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "exit {:?}\nstdout: {}\nstderr: {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout.clone()).unwrap()
-}
 
 /// The shared simulated bag.
 fn sim_bag() -> &'static Path {

@@ -3,44 +3,16 @@
 //! bad bags (truncated, garbage, wrong frame size) refused with an error
 //! naming the bag, a non-zero exit and no panic.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Command;
+
+mod common;
+use common::{ok, refused, spherevo, temp_dir};
 
 use prost::Message;
 use spherevo::bag::proto::{self, RawImage};
 use spherevo::bag::{image_topic, RIG_ATTACHMENT};
 use spherevo::config::BUILTIN_UAV_RIG;
-
-fn spherevo() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_spherevo"))
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("spherevo-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "exit {:?}\nstdout: {}\nstderr: {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout.clone()).unwrap()
-}
-
-/// A refused command: exit 1 (an error, not a panic's 101), a message that
-/// names `what`.
-fn refused(out: &Output, what: &str) -> String {
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
-    assert!(!stderr.contains("panicked"), "{stderr}");
-    assert!(stderr.contains(what), "expected `{what}` in: {stderr}");
-    stderr
-}
 
 fn sim_bag(path: &Path, frames: u32, seed: u32) {
     ok(&spherevo()

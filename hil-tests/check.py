@@ -248,6 +248,73 @@ def lost(out, args):
     sigterm(out, "lost", ev)
 
 
+def read_mavlink(path):
+    """Messages recorded by mavlink_rx.py (dicts), in arrival order."""
+    msgs = []
+    try:
+        for line in open(path, errors="replace"):
+            try:
+                msgs.append(json.loads(line))
+            except ValueError:
+                continue
+    except OSError:
+        pass
+    return msgs
+
+
+def finite(v):
+    return all(math.isfinite(x) for x in (v if isinstance(v, list) else [v]))
+
+
+def mavlink(out, gt):
+    """What pymavlink received on the host from the guest's ttyS1, split
+    into the two daemon runs by the feeders' windows (VPE `usec` is the
+    guest's CLOCK_MONOTONIC: no TIMESYNC answer comes from the host)."""
+    say("MAVLink on the guest's ttyS1 -> QEMU chardev -> TCP -> pymavlink on the host")
+    msgs = read_mavlink(os.path.join(out, "mavlink.jsonl"))
+    counts = {}
+    for m in msgs:
+        counts[m.get("mavpackettype", "?")] = counts.get(m.get("mavpackettype", "?"), 0) + 1
+    say(f"    received: {counts or 'nothing'}")
+    vpe = [m for m in msgs if m.get("mavpackettype") == "VISION_POSITION_ESTIMATE"]
+    hb = [m for m in msgs if m.get("mavpackettype") == "HEARTBEAT"]
+    check(len(vpe) > 0, "pymavlink received VISION_POSITION_ESTIMATE")
+    check(len(hb) > 0 and all(m["type"] == 18 and m["_comp"] == 197 for m in hb),
+          "HEARTBEAT: MAV_TYPE_ONBOARD_CONTROLLER (18) from component 197")
+    if not vpe:
+        return
+    check(all(m["_comp"] == 197 for m in vpe), "VISION_POSITION_ESTIMATE from component 197")
+    keys = ["x", "y", "z", "roll", "pitch", "yaw", "covariance"]
+    check(all(finite(m[k]) for m in vpe for k in keys), "no NaN or infinity in position, attitude or covariance")
+    check(all(isinstance(m.get("covariance"), list) and len(m["covariance"]) == 21 for m in vpe),
+          "covariance present (21 floats: the MAVLink 2 extension)")
+    for name in ("nominal", "lost"):
+        j = last_json(os.path.join(out, f"run-{name}.log"))
+        fj = last_json(os.path.join(out, f"feed-{name}.log"))
+        if not j or not fj:
+            check(False, f"{name}: run and feeder reports present for the MAVLink window")
+            continue
+        lo = fj["start_ns"] - 1_000_000_000
+        hi = fj["start_ns"] + int(fj["wall_s"] * 1e9) + 5_000_000_000
+        win = [m for m in vpe if lo <= m["usec"] * 1000 <= hi]
+        check(len(win) == j["published"],
+              f"{name}: one VISION_POSITION_ESTIMATE per published pose ({len(win)} received, {j['published']} published)")
+        resets = sorted({m["reset_counter"] for m in win})
+        say(f"    {name}: reset_counter values {resets}")
+        if name != "nominal" or not gt:
+            continue
+        est = [(m["usec"] * 1000, m["x"], m["y"], m["z"]) for m in win]
+        pairs = match_gt(est, gt, fj["start_ns"], fj["rate"], fj["t0_ns"])
+        if len(pairs) < 10:
+            check(False, f"nominal (MAVLink): only {len(pairs)} poses matched to ground truth")
+            continue
+        ate, scale = umeyama_ate([p[0] for p in pairs], [p[1] for p in pairs])
+        gl = sum(math.dist(pairs[i][1], pairs[i + 1][1]) for i in range(len(pairs) - 1))
+        say(f"    nominal trajectory from VISION_POSITION_ESTIMATE (NED): {len(pairs)} matched to ground truth, "
+            f"ATE {ate * 1000:.1f} mm ({100 * ate / max(gl, 1e-9):.2f} % of the {gl:.2f} m path), sim3 scale {scale:.3f}")
+        check(ate <= 0.05 * gl, "nominal (MAVLink): ATE <= 5 % of the path")
+
+
 def last_json_text(text):
     for line in reversed(text.splitlines()):
         line = line.strip()
@@ -280,17 +347,7 @@ def main():
         f"{sp['frame_sets_per_s']:.2f} frame sets/s; feed rate factor {rate} (bag: 10 fps)" if sp else "guest speed test: no result")
     nominal(out, args, gt)
     lost(out, args)
-    mav = os.path.join(out, "mavlink.jsonl")
-    counts = {}
-    if os.path.exists(mav):
-        for line in open(mav, errors="replace"):
-            try:
-                t = json.loads(line).get("mavpackettype", "?")
-            except ValueError:
-                continue
-            counts[t] = counts.get(t, 0) + 1
-    say(f"MAVLink on the guest's ttyS1 (pymavlink on the host): {counts or 'no messages'}"
-        + ("" if counts else " (the daemon has no MAVLink publisher in this build)"))
+    mavlink(out, gt)
     say("scenario 3 gpio: " + (open(os.path.join(out, "gpio.txt")).read().strip() if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"))
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
     with open(os.path.join(out, "summary.txt"), "w") as f:

@@ -88,7 +88,9 @@ OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR * 2 / 3))")
 timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
     --pose-log "$OUT/lost-poses.csv" --json >"$OUT/run-lost.log" 2>&1 &
 run=$!
-feed "$OUT/feed-lost.log" --duration "$DUR" --outage "$OUTAGE"
+# Looped, so the feed outlasts the outage whatever the guest's speed (one pass
+# of the bag takes 10 s / rate, shorter than $DUR on a fast guest).
+feed "$OUT/feed-lost.log" --loop --duration "$DUR" --outage "$OUTAGE"
 wait "$feeder"
 event lost-feeder-done
 sleep 2

@@ -189,8 +189,16 @@ def sigterm(out, name, ev):
         return
     dt = (b - a) / 1e9
     check(dt < 1.0, f"scenario 4 ({name}): SIGTERM -> exit in {dt:.2f} s (< 1 s)")
-    shm = open(os.path.join(out, f"{name}-shm-after.txt")).read().split() if os.path.exists(os.path.join(out, f"{name}-shm-after.txt")) else ["?"]
-    check(shm == [], f"scenario 4 ({name}): /dev/shm empty after exit ({shm})")
+    # iceoryx2 keeps one 16-byte `*.global_mgmt` segment per boot by design
+    # (a counter shared by every iceoryx2 process, iceoryx2 #1650): not the
+    # daemon's; its node, service and data segments must all be gone.
+    def listing(suffix):
+        p = os.path.join(out, f"{name}-{suffix}-after.txt")
+        return open(p).read().split() if os.path.exists(p) else ["?"]
+    shm = [f for f in listing("shm") if not f.endswith(".global_mgmt")]
+    check(shm == [], f"scenario 4 ({name}): /dev/shm holds nothing of the daemon after exit ({shm})")
+    iox = listing("iox")
+    check(iox == [], f"scenario 4 ({name}): no iceoryx2 node or service left in /tmp/iceoryx2 ({iox})")
 
 
 def nominal(out, args, gt):

@@ -57,6 +57,7 @@ stop_run() {
     wait "$1"
     echo "HIL: $2 exit status $?"
     ls -A /dev/shm >"$OUT/$2-shm-after.txt"
+    ls -A /tmp/iceoryx2/nodes /tmp/iceoryx2/services 2>/dev/null | grep -v '^/\|^$' >"$OUT/$2-iox-after.txt"
 }
 
 # ---- capture: feed the three loopback devices, `spherevo record` the captures ----
@@ -84,7 +85,7 @@ stop_run "$run" nominal
 
 # ---- 2 one camera lost mid-run (its device closed), then back ----
 echo "HIL-SCENARIO camera-lost"
-OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR * 2 / 3))")
+OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR / 2))")
 timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
     --pose-log "$OUT/lost-poses.csv" --json >"$OUT/run-lost.log" 2>&1 &
 run=$!

@@ -76,7 +76,7 @@
 //! are ill-conditioned configurations, errors up to ~1e-5 degree).
 //!
 //! Cost (`benches/relpose_5pt.rs` problems, x86-64 baseline SSE2): about
-//! 25k instructions per `essential_5pt` call (Valgrind instruction counts):
+//! 24.5k instructions per `essential_5pt` call (Valgrind instruction counts):
 //! constraint matrix ~5.4k, elimination ~3.5k, Sturm construction and root
 //! isolation ~3k, Newton polishing ~3k, null space ~2.4k, back-substitution
 //! ~3.4k (about 5 real roots per problem).
@@ -318,15 +318,33 @@ fn combine(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Matrix3<f64> {
 }
 
 /// `[det E, vec(2 E E^T E - trace(E E^T) E)]`: zero for an essential matrix.
+///
+/// Written out: `S = E E^T` is symmetric (six dot products instead of
+/// nine), and `det E` is the triple product of `E`'s rows; this runs for
+/// every root, inside RANSAC. Entries in column-major order.
+#[inline(always)]
 fn essential_residual(e: &Matrix3<f64>) -> SVector<f64, 10> {
-    let eet = e * e.transpose();
-    let t = 2.0 * eet * e - eet.trace() * e;
-    let mut r = SVector::<f64, 10>::zeros();
-    r[0] = e.determinant();
-    for (k, v) in t.iter().enumerate() {
-        r[k + 1] = *v;
-    }
-    r
+    let row = |i: usize| Vector3::new(e[(i, 0)], e[(i, 1)], e[(i, 2)]);
+    let (r_0, r_1, r_2) = (row(0), row(1), row(2));
+    let (s_00, s_11, s_22) = (r_0.dot(&r_0), r_1.dot(&r_1), r_2.dot(&r_2));
+    let (s_01, s_02, s_12) = (r_0.dot(&r_1), r_0.dot(&r_2), r_1.dot(&r_2));
+    let trace = s_00 + s_11 + s_22;
+    // Row i of 2 S E - trace E: 2 sum_k s_ik row_k - trace row_i.
+    let t_0 = 2.0 * (s_00 * r_0 + s_01 * r_1 + s_02 * r_2) - trace * r_0;
+    let t_1 = 2.0 * (s_01 * r_0 + s_11 * r_1 + s_12 * r_2) - trace * r_1;
+    let t_2 = 2.0 * (s_02 * r_0 + s_12 * r_1 + s_22 * r_2) - trace * r_2;
+    SVector::<f64, 10>::from([
+        r_0.dot(&r_1.cross(&r_2)),
+        t_0[0],
+        t_1[0],
+        t_2[0],
+        t_0[1],
+        t_1[1],
+        t_2[1],
+        t_0[2],
+        t_1[2],
+        t_2[2],
+    ])
 }
 
 /// Gauss-Newton on the essential constraints over the unit null-space

@@ -34,6 +34,7 @@
 //! | `frame_timeout_ms` | a camera silent this long is closed and reopened (with backoff) |
 
 pub mod assemble;
+pub mod device_error;
 pub mod output;
 pub mod source;
 pub mod trigger;

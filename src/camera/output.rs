@@ -18,25 +18,7 @@ use v4l::{Device, Format, FourCC};
 
 use crate::track::ImageView;
 
-/// Why writing to an output device failed; names the device.
-#[derive(Debug, thiserror::Error)]
-pub enum OutputError {
-    #[error("{device}: cannot open: {source}")]
-    Open {
-        device: PathBuf,
-        #[source]
-        source: io::Error,
-    },
-    #[error("{device}: {message}")]
-    Unsupported { device: PathBuf, message: String },
-    #[error("{device}: {what}: {source}")]
-    Io {
-        device: PathBuf,
-        what: &'static str,
-        #[source]
-        source: io::Error,
-    },
-}
+pub use super::device_error::DeviceError as OutputError;
 
 /// An output device configured for `width x height` GREY frames.
 pub struct V4l2Output {

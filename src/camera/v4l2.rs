@@ -35,6 +35,7 @@ use v4l::io::traits::CaptureStream;
 use v4l::video::Capture;
 use v4l::{Device, Format, FourCC};
 
+use super::device_error::DeviceError;
 use crate::config::{CameraConfig, PixelFormat};
 use crate::track::GrayImage;
 
@@ -48,21 +49,9 @@ pub const POLL_SLICE: Duration = Duration::from_millis(100);
 /// Why capture failed. Every variant names the device.
 #[derive(Debug, thiserror::Error)]
 pub enum CaptureError {
-    #[error("{device}: cannot open: {source}")]
-    Open {
-        device: PathBuf,
-        #[source]
-        source: io::Error,
-    },
-    #[error("{device}: {message}")]
-    Unsupported { device: PathBuf, message: String },
-    #[error("{device}: {what}: {source}")]
-    Io {
-        device: PathBuf,
-        what: &'static str,
-        #[source]
-        source: io::Error,
-    },
+    /// Opening, configuring or polling the device failed.
+    #[error(transparent)]
+    Device(#[from] DeviceError),
     #[error("{device}: no frame within {timeout_ms} ms")]
     Timeout { device: PathBuf, timeout_ms: u64 },
     #[error("{device}: capture stopped")]
@@ -241,7 +230,7 @@ impl V4l2Camera {
     ) -> Result<Self, CaptureError> {
         let dp = || device.to_path_buf();
         let io_err = |what: &'static str| {
-            move |source: io::Error| CaptureError::Io {
+            move |source: io::Error| DeviceError::Io {
                 device: device.to_path_buf(),
                 what,
                 source,
@@ -249,7 +238,7 @@ impl V4l2Camera {
         };
         // /dev/v4l/by-id/... are symlinks: resolve for clearer errors.
         let resolved = std::fs::canonicalize(device).unwrap_or_else(|_| device.to_path_buf());
-        let dev = Device::with_path(&resolved).map_err(|source| CaptureError::Open {
+        let dev = Device::with_path(&resolved).map_err(|source| DeviceError::Open {
             device: dp(),
             source,
         })?;
@@ -258,13 +247,13 @@ impl V4l2Camera {
         if !flags.contains(v4l::capability::Flags::VIDEO_CAPTURE)
             || !flags.contains(v4l::capability::Flags::STREAMING)
         {
-            return Err(CaptureError::Unsupported {
+            return Err(CaptureError::Device(DeviceError::Unsupported {
                 device: dp(),
                 message: format!(
                     "`{}` ({}) is not a streaming capture device (capabilities {flags})",
                     caps.card, caps.driver
                 ),
-            });
+            }));
         }
         let want = fourcc(format);
         // A device already in the wanted format is left alone: v4l2loopback
@@ -276,13 +265,13 @@ impl V4l2Camera {
                 .map_err(io_err("VIDIOC_S_FMT"))?,
         };
         if got.width != width || got.height != height || got.fourcc != want {
-            return Err(CaptureError::Unsupported {
+            return Err(CaptureError::Device(DeviceError::Unsupported {
                 device: dp(),
                 message: format!(
                     "the driver gives {}x{} {}, the config asks for {width}x{height} {}",
                     got.width, got.height, got.fourcc, want
                 ),
-            });
+            }));
         }
         let bpp = if format == PixelFormat::Yuyv { 2 } else { 1 };
         let stride = if got.stride == 0 {
@@ -291,10 +280,10 @@ impl V4l2Camera {
             got.stride as usize
         };
         if stride < width as usize * bpp {
-            return Err(CaptureError::Unsupported {
+            return Err(CaptureError::Device(DeviceError::Unsupported {
                 device: dp(),
                 message: format!("bytesperline {stride} is shorter than a row"),
-            });
+            }));
         }
         if fps.is_finite() && fps > 0.0 {
             // Many drivers (and loopback devices) fix the rate: not an error.
@@ -331,10 +320,10 @@ impl V4l2Camera {
     /// Opens the camera of a config block (its `device` is required).
     pub fn open_config(cam: &CameraConfig, timeout: Duration) -> Result<Self, CaptureError> {
         let Some(device) = cam.device.as_deref() else {
-            return Err(CaptureError::Unsupported {
+            return Err(CaptureError::Device(DeviceError::Unsupported {
                 device: PathBuf::from(format!("<camera {}>", cam.name)),
                 message: "no `device` configured".into(),
-            });
+            }));
         };
         Self::open(
             Path::new(device),
@@ -377,11 +366,11 @@ impl V4l2Camera {
                 Ok(_) => break,
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                 Err(source) => {
-                    return Err(CaptureError::Io {
+                    return Err(CaptureError::Device(DeviceError::Io {
                         device: self.device.clone(),
                         what: "poll",
                         source,
-                    })
+                    }))
                 }
             }
             if started.elapsed() >= self.timeout {
@@ -393,7 +382,7 @@ impl V4l2Camera {
         }
         // Ready: `next` re-queues the previous buffer and dequeues this one.
         let (buf, meta) =
-            CaptureStream::next(&mut self.stream).map_err(|source| CaptureError::Io {
+            CaptureStream::next(&mut self.stream).map_err(|source| DeviceError::Io {
                 device: self.device.clone(),
                 what: "VIDIOC_DQBUF",
                 source,

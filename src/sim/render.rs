@@ -48,11 +48,19 @@
 //! `std::thread::scope` (every camera's bands at once). The ray stage works
 //! on eight pixels at a time in fixed-size lane arrays without branches
 //! (ray rotation, exit face chosen by cross-multiplied comparisons so only
-//! one reciprocal per ray, footprint and filter parameters), which LLVM
-//! compiles to SSE; only the texel fetches are per pixel (one 4-byte load
-//! per bilinear lookup, see [`Texture`]). All of it is f32; the
-//! ground-truth functions below use f64. The cost is ~270-310 instructions
-//! per pixel; the built-in flight's 300 frame sets are 276 M pixels.
+//! one reciprocal per ray, footprint and filter parameters), and so does
+//! the texture filter ([`sample_filtered_lanes`]: texel addressing,
+//! bilinear weights and level blends on lanes, the level looked up once when
+//! all eight pixels see the same face at the same level, the usual case);
+//! only the texel fetches are per pixel (one 4-byte load per bilinear
+//! lookup, see [`Texture`]). On x86-64 CPUs with AVX2 the band loop is
+//! compiled a second time for AVX2 and chosen at run time: eight f32 per
+//! instruction instead of SSE's four, and the same IEEE operations in the
+//! same order (no fused multiply-add), so the images are the same bytes on
+//! every CPU. All of it is f32; the ground-truth functions below use f64.
+//! The cost is ~195 instructions per pixel (callgrind, AVX2); the built-in
+//! flight's 300 frame sets are 276 M pixels (`examples/render_time.rs`
+//! times them).
 //!
 //! # Ground truth
 //! [`Renderer::hit`] intersects a pixel's ray (f64) with the box,
@@ -74,15 +82,16 @@ use crate::config::Rig;
 use crate::sim::flight::Flight;
 use crate::sim::hallway::Hallway;
 use crate::sim::texture::{
-    footprint_filter, round_i32, FootprintFilter, ProceduralOptions, Texture, MAX_ANISOTROPY,
+    footprint_filter, round_i32, sample_filtered_lanes, FootprintFilter, ProceduralOptions,
+    Texture, MAX_ANISOTROPY, SAMPLE_LANES,
 };
 
 /// Faces of the box.
 pub const FACE_COUNT: usize = 6;
 /// Most motion-blur sub-frames per image.
 pub const MAX_BLUR_SAMPLES: usize = 16;
-/// Pixels per step of the ray stage.
-const LANES: usize = 8;
+/// Pixels per step of the ray stage (those of the texture lanes).
+const LANES: usize = SAMPLE_LANES;
 /// Frame rate of the built-in flight.
 pub const BUILTIN_FPS: f64 = 30.0;
 /// Frame sets of the built-in flight.
@@ -524,8 +533,43 @@ impl Renderer {
         }
     }
 
-    /// Renders rows `row0..` of camera `k` into `buf` (whole rows).
+    /// Renders rows `row0..` of camera `k` into `buf` (whole rows), with
+    /// AVX2 code where the CPU has it (the lane loops then run eight f32 at
+    /// a time instead of four; the same IEEE operations, so the same bytes).
     fn render_rows(
+        &self,
+        k: usize,
+        row0: usize,
+        buf: &mut [u8],
+        poses: &[Isometry3<f64>],
+        frame_index: u64,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above), the only
+            // requirement of the target-feature function.
+            unsafe { self.render_rows_avx2(k, row0, buf, poses, frame_index) };
+            return;
+        }
+        self.render_rows_lanes(k, row0, buf, poses, frame_index);
+    }
+
+    /// [`Self::render_rows_lanes`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn render_rows_avx2(
+        &self,
+        k: usize,
+        row0: usize,
+        buf: &mut [u8],
+        poses: &[Isometry3<f64>],
+        frame_index: u64,
+    ) {
+        self.render_rows_lanes(k, row0, buf, poses, frame_index);
+    }
+
+    #[inline(always)]
+    fn render_rows_lanes(
         &self,
         k: usize,
         row0: usize,
@@ -593,7 +637,7 @@ impl Renderer {
     /// (`m <= LANES`) from one sub-frame pose to `acc`. The ray stage works
     /// on fixed-size lane arrays without branches so that it vectorises;
     /// the texture lookups are per pixel.
-    #[inline]
+    #[inline(always)]
     fn shade_lanes(
         &self,
         sp: &SubPose,
@@ -652,8 +696,10 @@ impl Renderer {
         for j in 0..LANES {
             filt[j] = footprint_filter(minor[j], major[j], du[j], dv[j], cap, log2s[j], tops[j]);
         }
+        let tex: [&Texture; LANES] = std::array::from_fn(|j| self.scene.faces[face[j]].as_ref());
+        let s = sample_filtered_lanes(&tex, &u, &v, &filt);
         for j in 0..m {
-            acc[j] += self.scene.faces[face[j]].sample_filtered(u[j], v[j], &filt[j]);
+            acc[j] += s[j];
         }
     }
 }
@@ -976,6 +1022,24 @@ mod tests {
         other.render(&pose, 5, &mut c);
         let same = a[0].iter().zip(&c[0]).filter(|(x, y)| x == y).count();
         assert!(same < a[0].len() / 5, "{same}");
+    }
+
+    #[test]
+    fn dispatched_and_portable_paths_render_the_same_bytes() {
+        // `render` takes the AVX2 path where the CPU has it; the portable
+        // lane code must give the same bytes (same operations, same order).
+        let (r, f) = fixture();
+        for (t, blur) in [(1.5, 1usize), (6.0, 3)] {
+            let poses: Vec<Isometry3<f64>> =
+                (0..blur).map(|j| f.pose_at(t + 0.004 * j as f64)).collect();
+            let mut a = r.new_buffers();
+            r.render_blurred(&poses, 3, &mut a);
+            for (k, img) in a.iter().enumerate() {
+                let mut b = vec![0u8; img.len()];
+                r.render_rows_lanes(k, 0, &mut b, &poses, 3);
+                assert!(*img == b, "t {t} cam {k}");
+            }
+        }
     }
 
     /// A one-texel bright marker at a known surface position of every face.

@@ -31,7 +31,8 @@
 //! Texels are stored as 8-bit quads (a texel with its right, lower and
 //! lower-right neighbours), so a bilinear lookup is one 4-byte load; the
 //! filter arithmetic is branch-free so the renderer can run it on eight
-//! pixels at once.
+//! pixels at once ([`sample_filtered_lanes`]: [`Texture::sample_filtered`]
+//! on lane arrays, the same operations in the same order, so bit-identical).
 //!
 //! # Procedural texture
 //! Multi-octave value noise (random lattice values on periods
@@ -290,9 +291,9 @@ impl Texture {
             quads.resize(quads.len() + level.stored_len(), [0u8; 4]);
             let q8 = |v: f32| (v + 0.5).clamp(0.0, 255.0) as u8;
             for y in 0..lh {
-                let y1 = (y + 1) % lh;
+                let y1 = (y + 1) & (lh - 1);
                 for x in 0..lw {
-                    let x1 = (x + 1) % lw;
+                    let x1 = (x + 1) & (lw - 1);
                     quads[level.index(x as i32, y as i32)] = [
                         q8(cur[y * lw + x]),
                         q8(cur[y * lw + x1]),
@@ -308,8 +309,8 @@ impl Texture {
             let mut next = Vec::with_capacity(nw * nh);
             for y in 0..nh {
                 for x in 0..nw {
-                    let (x0, x1) = (2 * x % lw, (2 * x + 1) % lw);
-                    let (y0, y1) = (2 * y % lh, (2 * y + 1) % lh);
+                    let (x0, x1) = ((2 * x) & (lw - 1), (2 * x + 1) & (lw - 1));
+                    let (y0, y1) = ((2 * y) & (lh - 1), (2 * y + 1) & (lh - 1));
                     let at = |xx: usize, yy: usize| cur[yy * lw + xx];
                     next.push(0.25 * (at(x0, y0) + at(x1, y0) + at(x0, y1) + at(x1, y1)));
                 }
@@ -472,6 +473,194 @@ impl Texture {
         let bot = c + fx * (d - c);
         top + fy * (bot - top)
     }
+}
+
+/// Pixels per call of [`sample_filtered_lanes`].
+pub const SAMPLE_LANES: usize = 8;
+
+/// Per-lane parameters of one pyramid level (structure of arrays, so the
+/// texel addressing runs on lane arrays).
+#[derive(Debug, Clone, Copy, Default)]
+struct LevelLanes {
+    scale_u: [f32; SAMPLE_LANES],
+    scale_v: [f32; SAMPLE_LANES],
+    mask_w: [i32; SAMPLE_LANES],
+    mask_h: [i32; SAMPLE_LANES],
+    blocks_per_row: [u32; SAMPLE_LANES],
+    offset: [u32; SAMPLE_LANES],
+}
+
+impl LevelLanes {
+    #[inline(always)]
+    fn splat(l: &Level) -> Self {
+        Self {
+            scale_u: [l.scale_u; SAMPLE_LANES],
+            scale_v: [l.scale_v; SAMPLE_LANES],
+            mask_w: [l.mask_w; SAMPLE_LANES],
+            mask_h: [l.mask_h; SAMPLE_LANES],
+            blocks_per_row: [l.blocks_per_row as u32; SAMPLE_LANES],
+            offset: [l.offset as u32; SAMPLE_LANES],
+        }
+    }
+
+    #[inline(always)]
+    fn set(&mut self, j: usize, l: &Level) {
+        self.scale_u[j] = l.scale_u;
+        self.scale_v[j] = l.scale_v;
+        self.mask_w[j] = l.mask_w;
+        self.mask_h[j] = l.mask_h;
+        self.blocks_per_row[j] = l.blocks_per_row as u32;
+        self.offset[j] = l.offset as u32;
+    }
+}
+
+/// [`Texture::sample_filtered`] on [`SAMPLE_LANES`] pixels at once, each
+/// with its own texture and filter. The arithmetic is the same, in the same
+/// order, so the results are bit-identical; but the texel addressing
+/// ([`Level::index`]), the bilinear weights and the blends run on lane
+/// arrays (vectorised), and only the 4-byte quad loads are per lane. Every
+/// lane takes as many taps as the lane with the most, the extra ones
+/// masked out of its sums; the next level is looked up only if some lane
+/// blends.
+#[inline(always)]
+pub fn sample_filtered_lanes(
+    tex: &[&Texture; SAMPLE_LANES],
+    u_m: &[f32; SAMPLE_LANES],
+    v_m: &[f32; SAMPLE_LANES],
+    f: &[FootprintFilter; SAMPLE_LANES],
+) -> [f32; SAMPLE_LANES] {
+    const L: usize = SAMPLE_LANES;
+    let mut p0 = LevelLanes::default();
+    let mut p1 = LevelLanes::default();
+    let mut ok = [false; L];
+    let mut quads: [&[[u8; 4]]; L] = [&[]; L];
+    // Negative or NaN levels become huge indices and miss (sample 0).
+    let level: [usize; L] = std::array::from_fn(|j| round_i32(f[j].level) as usize);
+    let taps: [u32; L] =
+        std::array::from_fn(|j| (round_i32(f[j].taps) as u32).clamp(1, MAX_ANISOTROPY));
+    // Usually all lanes see the same face at the same level: one lookup.
+    let uniform = (1..L).all(|j| std::ptr::eq(tex[j], tex[0]) && level[j] == level[0]);
+    if uniform {
+        let t = tex[0];
+        quads = [&t.quads; L];
+        if let Some(l0) = t.levels.get(level[0]) {
+            ok = [true; L];
+            p0 = LevelLanes::splat(l0);
+            p1 = LevelLanes::splat(t.levels.get(level[0] + 1).unwrap_or(l0));
+        } else {
+            return [0.0; L];
+        }
+    } else {
+        for j in 0..L {
+            let t = tex[j];
+            quads[j] = &t.quads;
+            let (l0, l1) = match t.levels.get(level[j]) {
+                Some(l0) => {
+                    ok[j] = true;
+                    (l0, t.levels.get(level[j] + 1).unwrap_or(l0))
+                }
+                None => (&t.levels[0], &t.levels[0]),
+            };
+            p0.set(j, l0);
+            p1.set(j, l1);
+        }
+    }
+    let blend: [bool; L] = std::array::from_fn(|j| f[j].frac > 0.0);
+    let any_blend = blend.iter().any(|&b| b);
+    let most = taps.iter().copied().max().unwrap_or(1);
+    let mut n = [0f32; L];
+    let mut u = [0f32; L];
+    let mut v = [0f32; L];
+    for j in 0..L {
+        n[j] = taps[j] as f32;
+        let k0 = 0.5 * (1.0 - n[j]);
+        // One tap: at the centre itself (as the scalar path).
+        let single = taps[j] == 1;
+        u[j] = if single {
+            u_m[j]
+        } else {
+            u_m[j] + k0 * f[j].step_u
+        };
+        v[j] = if single {
+            v_m[j]
+        } else {
+            v_m[j] + k0 * f[j].step_v
+        };
+    }
+    let (mut a, mut b) = ([0f32; L], [0f32; L]);
+    for tap in 0..most {
+        let s0 = bilinear_lanes(&quads, &p0, &u, &v);
+        for j in 0..L {
+            a[j] = if tap < taps[j] { a[j] + s0[j] } else { a[j] };
+        }
+        if any_blend {
+            let s1 = bilinear_lanes(&quads, &p1, &u, &v);
+            for j in 0..L {
+                b[j] = if tap < taps[j] { b[j] + s1[j] } else { b[j] };
+            }
+        }
+        for j in 0..L {
+            u[j] += f[j].step_u;
+            v[j] += f[j].step_v;
+        }
+    }
+    let mut out = [0f32; L];
+    for j in 0..L {
+        let r = if blend[j] {
+            a[j] + f[j].frac * (b[j] - a[j])
+        } else {
+            a[j]
+        };
+        // x / 1 is exactly x, so one tap needs no special case.
+        out[j] = if ok[j] { r / n[j] } else { 0.0 };
+    }
+    out
+}
+
+/// [`Texture::bilinear`] on lane arrays: the same rounding and weights;
+/// [`Level::index`] with the lanes' level parameters.
+#[inline(always)]
+fn bilinear_lanes(
+    quads: &[&[[u8; 4]]; SAMPLE_LANES],
+    p: &LevelLanes,
+    u: &[f32; SAMPLE_LANES],
+    v: &[f32; SAMPLE_LANES],
+) -> [f32; SAMPLE_LANES] {
+    const L: usize = SAMPLE_LANES;
+    const MAGIC: f32 = 12_582_912.0;
+    let b = BLOCK as u32;
+    let mut idx = [0u32; L];
+    let mut fx = [0f32; L];
+    let mut fy = [0f32; L];
+    for j in 0..L {
+        let (tx, ty) = (u[j] * p.scale_u[j], v[j] * p.scale_v[j]);
+        let (xr, yr) = (tx + (MAGIC - 1.0), ty + (MAGIC - 1.0));
+        let xi = (xr.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+        let yi = (yr.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+        fx[j] = (tx - 0.5) - (xr - MAGIC);
+        fy[j] = (ty - 0.5) - (yr - MAGIC);
+        let (x, y) = ((xi & p.mask_w[j]) as u32, (yi & p.mask_h[j]) as u32);
+        let block = (y / b) * p.blocks_per_row[j] + x / b;
+        idx[j] = p.offset[j] + block * (b * b) + (y % b) * b + x % b;
+    }
+    let mut q = [0u32; L];
+    for j in 0..L {
+        q[j] = quads[j]
+            .get(idx[j] as usize)
+            .map_or(0, |t| u32::from_le_bytes(*t));
+    }
+    let mut out = [0f32; L];
+    for j in 0..L {
+        // Bytes < 256: the signed conversion is exact (and vectorises).
+        let a = (q[j] & 0xff) as i32 as f32;
+        let bb = ((q[j] >> 8) & 0xff) as i32 as f32;
+        let c = ((q[j] >> 16) & 0xff) as i32 as f32;
+        let d = (q[j] >> 24) as i32 as f32;
+        let top = a + fx[j] * (bb - a);
+        let bot = c + fx[j] * (d - c);
+        out[j] = top + fy[j] * (bot - top);
+    }
+    out
 }
 
 /// How one pixel's footprint is filtered: mip level (an integer, as f32),
@@ -639,9 +828,12 @@ fn smoothstep(t: f32) -> f32 {
     t * t * (3.0 - 2.0 * t)
 }
 
-/// Adds wrapping value noise of lattice `period` texels and amplitude `amp`.
+/// Adds wrapping value noise of lattice `period` texels and amplitude `amp`
+/// to the `n x n` image (`n` and `period` powers of two: the wrap and the
+/// lattice cell are bit masks and shifts, not divisions).
 fn add_value_noise(img: &mut [f32], n: usize, period: usize, amp: f32, rng: &mut ChaCha8Rng) {
     let g = n / period;
+    let shift = period.trailing_zeros();
     let lattice: Vec<f32> = (0..g * g).map(|_| rng.gen_range(-1.0..1.0)).collect();
     // Interpolate each lattice row along x, then blend rows along y.
     let mut rows = vec![0f32; g * n];
@@ -650,15 +842,15 @@ fn add_value_noise(img: &mut [f32], n: usize, period: usize, amp: f32, rng: &mut
         .collect();
     for gy in 0..g {
         for x in 0..n {
-            let (gx, k) = (x / period, x % period);
+            let (gx, k) = (x >> shift, x & (period - 1));
             let a = lattice[gy * g + gx];
-            let b = lattice[gy * g + (gx + 1) % g];
+            let b = lattice[gy * g + ((gx + 1) & (g - 1))];
             rows[gy * n + x] = a + weights[k] * (b - a);
         }
     }
     for y in 0..n {
-        let (gy, k) = (y / period, y % period);
-        let (r0, r1) = (gy * n, ((gy + 1) % g) * n);
+        let (gy, k) = (y >> shift, y & (period - 1));
+        let (r0, r1) = (gy * n, ((gy + 1) & (g - 1)) * n);
         let wy = weights[k];
         let out = &mut img[y * n..(y + 1) * n];
         for (x, o) in out.iter_mut().enumerate() {
@@ -685,17 +877,19 @@ fn normalise(img: &mut [f32], mean: f32, std: f32) {
 /// Shapes keep this fraction of what lies under them.
 const SHAPE_KEEP: f32 = 0.5;
 
+/// Rectangle on the wrapping `n x n` image (`n` a power of two).
 fn fill_rect(img: &mut [f32], n: usize, x0: usize, y0: usize, w: usize, h: usize, level: f32) {
     for y in y0..y0 + h {
-        let row = (y % n) * n;
+        let row = (y & (n - 1)) * n;
         for x in x0..x0 + w {
-            let p = &mut img[row + x % n];
+            let p = &mut img[row + (x & (n - 1))];
             *p = level + SHAPE_KEEP * *p;
         }
     }
 }
 
-/// Disc with a one-texel anti-aliased rim.
+/// Disc with a one-texel anti-aliased rim (`n` a power of two, as in
+/// [`fill_rect`]).
 fn fill_disc(img: &mut [f32], n: usize, cx: f32, cy: f32, r: f32, level: f32) {
     let ext = (r + 1.0).ceil() as i64;
     let (ix, iy) = (cx.floor() as i64, cy.floor() as i64);
@@ -706,7 +900,7 @@ fn fill_disc(img: &mut [f32], n: usize, cx: f32, cy: f32, r: f32, level: f32) {
             let dy = y as f32 + 0.5 - cy;
             let cover = (r + 0.5 - (dx * dx + dy * dy).sqrt()).clamp(0.0, 1.0);
             if cover > 0.0 {
-                let idx = (y.rem_euclid(ni) * ni + x.rem_euclid(ni)) as usize;
+                let idx = ((y & (ni - 1)) * ni + (x & (ni - 1))) as usize;
                 let p = &mut img[idx];
                 let painted = level + SHAPE_KEEP * *p;
                 *p += cover * (painted - *p);
@@ -882,6 +1076,72 @@ mod tests {
         // At a bright texel's centre (texel 11), the v-long footprint stays bright.
         let along_v = t.sample_aniso(0.115, 0.2, 0.002, 0.08, 0.0, 1.0, 8);
         assert!(along_v > 180.0, "{along_v}");
+    }
+
+    #[test]
+    fn lane_sampling_is_bit_identical_to_the_scalar_path() {
+        let opts = ProceduralOptions {
+            size_log2: 6,
+            texel_m: 0.05,
+        };
+        let a = Texture::procedural(1, &opts);
+        let data: Vec<f32> = (0..32 * 16).map(|i| (i * 37 % 251) as f32).collect();
+        let b = Texture::from_luma(32, 16, 0.1, &data).unwrap();
+        let same = |x: f32, y: f32| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan());
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (mut blended, mut multi) = (0, 0);
+        for round in 0..3000 {
+            // Even rounds: one texture, one footprint size (the one-level path).
+            let uniform = round % 2 == 0;
+            let tex: [&Texture; SAMPLE_LANES] =
+                std::array::from_fn(|j| if uniform || j % 3 != 0 { &a } else { &b });
+            let minor0: f32 = 10f32.powf(rng.gen_range(-4.0..0.5));
+            let ratio0: f32 = rng.gen_range(1.0..12.0);
+            let cap = if round % 3 == 0 { 8.0 } else { 4.0 };
+            let mut u = [0f32; SAMPLE_LANES];
+            let mut v = [0f32; SAMPLE_LANES];
+            let mut f = [FootprintFilter::default(); SAMPLE_LANES];
+            for j in 0..SAMPLE_LANES {
+                u[j] = rng.gen_range(-20.0..20.0);
+                v[j] = rng.gen_range(-20.0..20.0);
+                let (minor, ratio) = if uniform {
+                    (minor0, ratio0)
+                } else {
+                    (
+                        10f32.powf(rng.gen_range(-4.0..0.5)),
+                        rng.gen_range(1.0..12.0),
+                    )
+                };
+                let (du, dv) = (rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0));
+                let t = tex[j];
+                f[j] = footprint_filter(
+                    minor,
+                    minor * ratio,
+                    du,
+                    dv,
+                    cap,
+                    t.log2_texels_per_m(),
+                    t.top_level() as f32,
+                );
+            }
+            if round % 7 == 1 {
+                f[3].level = -1.0; // misses: 0
+                f[5].level = 99.0;
+            }
+            let lanes = sample_filtered_lanes(&tex, &u, &v, &f);
+            for j in 0..SAMPLE_LANES {
+                let scalar = tex[j].sample_filtered(u[j], v[j], &f[j]);
+                assert!(
+                    same(lanes[j], scalar),
+                    "round {round} lane {j}: {} vs {scalar}",
+                    lanes[j]
+                );
+                blended += usize::from(f[j].frac > 0.0);
+                multi += usize::from(f[j].taps > 1.0);
+            }
+        }
+        // Both filter branches were exercised.
+        assert!(blended > 1000 && multi > 1000, "{blended} {multi}");
     }
 
     #[test]

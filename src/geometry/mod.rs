@@ -93,6 +93,7 @@ pub fn bearing_is_valid(b: &Vector3<f64>) -> bool {
     n2.is_finite() && n2 > 1e-24
 }
 
+pub mod ba;
 pub mod calib_rotation;
 pub mod camera;
 pub mod epipolar_error;

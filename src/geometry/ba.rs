@@ -1,0 +1,1119 @@
+//! Sliding-window bundle adjustment on the multi-camera rig (paper Sec.
+//! IV-C), and the motion-only (pose-only) refinement of one frame set
+//! against known points.
+//!
+//! # Frames and cost
+//! A window holds rig poses `T_world_rig_p` (keyframes) and world points
+//! `X_l`. Internally a pose is kept as its inverse `(R_p, t_p) = T_rig_world`,
+//! so that the paper's cost reads directly: an observation `o` of point `l`
+//! by camera `k` of pose `p` at pixel `x_o` costs
+//! ```text
+//! X_rig = R_p X_l + t_p
+//! p_cam = r_cam_rig_k X_rig + t_cam_rig_k     (r_cam_rig = r_rig_cam^T,
+//!                                               t_cam_rig = -r_cam_rig t_rig_cam)
+//! e_o   = pi_k(p_cam) - x_o                    (pixels, 2-vector)
+//! C     = sum_o rho(|e_o|^2)
+//! ```
+//! through the camera's intrinsics and distortion (`pi_k` =
+//! [`CameraModel::project_with_jacobian`], analytic). `rho` is Huber
+//! (`e^2` below `delta`, `2 delta |e| - delta^2` above) or Cauchy
+//! (`delta^2 ln(1 + e^2 / delta^2)`), minimised by iteratively reweighted
+//! least squares (weight `rho' = 1` / `delta / |e|`, resp.
+//! `1 / (1 + e^2 / delta^2)`).
+//!
+//! # Jacobians
+//! A pose is perturbed on the left, `T_rig_world <- Exp(dw, dv) T_rig_world`,
+//! i.e. `X_rig <- Exp(dw) X_rig + dv`; with `A = J_pi r_cam_rig` (2x3):
+//! ```text
+//! d e / d(dw, dv) = A [ -[X_rig]_x  I ]        (2x6)
+//! d e / d X_l     = A R_p                      (2x3)
+//! ```
+//! (checked against central differences in the tests).
+//!
+//! # Levenberg-Marquardt with the Schur complement
+//! The normal equations `[U W; W^T V] [dp; dl] = -[g_p; g_l]` have a
+//! block-diagonal `V` (one 3x3 block per point). Each point is eliminated:
+//! ```text
+//! S   = U - sum_l W_l V_l^-1 W_l^T       (dense, 6 n_free square)
+//! S dp = -g_p + sum_l W_l V_l^-1 g_l
+//! dl  = V_l^-1 (-g_l - W_l^T dp)
+//! ```
+//! solved with nalgebra's Cholesky. Damping is Marquardt's
+//! (`diag *= 1 + lambda`, plus a tiny absolute floor so a point at
+//! infinity, whose depth the residuals do not see, keeps an invertible
+//! block). A step is kept only if it lowers the robust cost, else `lambda`
+//! grows tenfold; non-finite steps are rejected the same way.
+//!
+//! # Gauge
+//! Seven degrees of freedom (a similarity) are unobservable. The oldest pose
+//! is held fixed (6), and so is the second-oldest (its distance from the
+//! oldest fixes the scale, which ties the window's scale to the trajectory
+//! already published); `fixed_poses` in [`BaOptions`], at least 2.
+//!
+//! # Outliers
+//! After the solve every observation with a reprojection error above
+//! `outlier_px` is dropped and a few more iterations run without it. Points
+//! with fewer than two observations (after rejection) are left untouched.
+//!
+//! # Why hand-written
+//! No Rust sparse-BA crate is both maintained and fast enough at this size
+//! (tens of poses, hundreds of points, solved every keyframe on a small
+//! onboard CPU): the general sparse solvers factor the full system, and the
+//! rest are bindings to C++ libraries. The Schur structure above is a few
+//! hundred lines and needs nothing but nalgebra. The solver keeps its buffers
+//! between calls (no allocation once they have grown).
+
+// `!(a > b)` is deliberate throughout: it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+use nalgebra::{
+    DMatrix, DVector, Isometry3, Matrix2x3, Matrix3, Matrix6, Matrix6x3, Rotation3, Translation3,
+    UnitQuaternion, Vector2, Vector3, Vector6,
+};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::camera::CameraModel;
+use crate::config::Rig;
+
+/// One camera of the rig as the cost needs it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaCamera {
+    pub model: CameraModel,
+    /// `r_cam_rig = r_rig_cam^T`.
+    pub r_cam_rig: Rotation3<f64>,
+    /// `t_cam_rig = -r_cam_rig t_rig_cam`.
+    pub t_cam_rig: Vector3<f64>,
+}
+
+impl BaCamera {
+    /// The rig's cameras.
+    pub fn from_rig(rig: &Rig) -> Vec<BaCamera> {
+        rig.cameras
+            .iter()
+            .map(|c| {
+                let r_cam_rig = c.r_rig_cam.inverse();
+                BaCamera {
+                    model: c.model,
+                    r_cam_rig,
+                    t_cam_rig: -(r_cam_rig * c.t_rig_cam),
+                }
+            })
+            .collect()
+    }
+
+    /// Pixel of a rig-frame bearing (which starts at this camera's centre):
+    /// the image measurement the bearing was made from.
+    pub fn pixel_of_bearing(&self, bearing_rig: &Vector3<f64>) -> Option<Vector2<f64>> {
+        self.model.project(&(self.r_cam_rig * bearing_rig))
+    }
+
+    /// Pixel and `d pixel / d X_rig` of a rig-frame point.
+    fn project_rig(&self, x_rig: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+        let p_cam = self.r_cam_rig * x_rig + self.t_cam_rig;
+        let (px, j) = self.model.project_with_jacobian(&p_cam)?;
+        Some((px, j * self.r_cam_rig.matrix()))
+    }
+}
+
+/// Robust loss on the reprojection error (module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RobustLoss {
+    #[default]
+    Huber,
+    Cauchy,
+}
+
+impl RobustLoss {
+    /// `(rho(e^2), weight)` of an error of squared norm `e2`, scale `delta`.
+    #[inline]
+    fn eval(self, e2: f64, delta: f64) -> (f64, f64) {
+        let d2 = delta * delta;
+        match self {
+            RobustLoss::Huber => {
+                if e2 <= d2 {
+                    (e2, 1.0)
+                } else {
+                    let e = e2.sqrt();
+                    (2.0 * delta * e - d2, delta / e)
+                }
+            }
+            RobustLoss::Cauchy => {
+                let q = e2 / d2;
+                (d2 * q.ln_1p(), 1.0 / (1.0 + q))
+            }
+        }
+    }
+}
+
+/// Solver settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaOptions {
+    /// LM iterations (accepted or not) of the main solve.
+    pub iterations: u32,
+    /// Robust loss and its scale, pixels.
+    pub loss: RobustLoss,
+    pub loss_scale_px: f64,
+    /// Observations above this reprojection error are dropped after the
+    /// solve, pixels.
+    pub outlier_px: f64,
+    /// Oldest poses held fixed (gauge and scale), at least 2.
+    pub fixed_poses: usize,
+}
+
+impl Default for BaOptions {
+    fn default() -> Self {
+        Self {
+            iterations: 10,
+            loss: RobustLoss::Huber,
+            loss_scale_px: 1.0,
+            outlier_px: 3.0,
+            fixed_poses: 2,
+        }
+    }
+}
+
+/// One image observation of a window point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaObservation {
+    /// Index into [`BaProblem::poses`].
+    pub pose: u32,
+    /// Index into [`BaProblem::points`].
+    pub point: u32,
+    /// Camera of the rig.
+    pub camera: u8,
+    /// Measured pixel.
+    pub pixel: Vector2<f64>,
+    /// Still used (false once rejected as an outlier).
+    pub inlier: bool,
+}
+
+/// A window: poses oldest first, points, observations. The solve updates
+/// `poses`, `points` and the `inlier` flags in place.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BaProblem {
+    pub poses: Vec<Isometry3<f64>>,
+    pub points: Vec<Vector3<f64>>,
+    pub observations: Vec<BaObservation>,
+}
+
+impl BaProblem {
+    pub fn clear(&mut self) {
+        self.poses.clear();
+        self.points.clear();
+        self.observations.clear();
+    }
+}
+
+/// What a solve did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BaReport {
+    /// RMS reprojection error over the observations used, before and after,
+    /// pixels (the same observation set: the final inliers).
+    pub initial_rms_px: f64,
+    pub final_rms_px: f64,
+    /// Accepted LM steps.
+    pub iterations: u32,
+    /// Observations rejected as outliers.
+    pub outliers: usize,
+    /// Points that took part (at least two observations).
+    pub points: usize,
+    /// Observations that took part.
+    pub observations: usize,
+    /// False when nothing could be optimised (too few poses or points).
+    pub solved: bool,
+}
+
+/// The bundle adjuster's reusable state (see module doc).
+#[derive(Debug, Default)]
+pub struct BundleAdjuster {
+    opts: BaOptions,
+    r: Vec<Rotation3<f64>>,
+    t: Vec<Vector3<f64>>,
+    x: Vec<Vector3<f64>>,
+    r_try: Vec<Rotation3<f64>>,
+    t_try: Vec<Vector3<f64>>,
+    x_try: Vec<Vector3<f64>>,
+    /// Per point: observations in use.
+    n_obs: Vec<u32>,
+    /// Observations grouped by point (CSR).
+    start: Vec<u32>,
+    order: Vec<u32>,
+    fill: Vec<u32>,
+    u: Vec<Matrix6<f64>>,
+    g_p: Vec<Vector6<f64>>,
+    v: Vec<Matrix3<f64>>,
+    g_l: Vec<Vector3<f64>>,
+    w: Vec<Matrix6x3<f64>>,
+    used: Vec<bool>,
+    v_inv: Vec<Matrix3<f64>>,
+    y: Vec<Matrix6x3<f64>>,
+    s: DMatrix<f64>,
+    rhs: DVector<f64>,
+}
+
+/// Absolute damping floor (relative to the block's trace).
+const DAMPING_FLOOR: f64 = 1e-9;
+
+impl BundleAdjuster {
+    pub fn new(opts: BaOptions) -> Self {
+        Self {
+            opts,
+            ..Self::default()
+        }
+    }
+
+    pub fn options(&self) -> &BaOptions {
+        &self.opts
+    }
+
+    /// Solves the window in place (module doc). Degenerate input (one pose,
+    /// no point seen twice, non-finite values) leaves it unchanged and
+    /// reports `solved: false`; it never panics.
+    pub fn solve(&mut self, cams: &[BaCamera], problem: &mut BaProblem) -> BaReport {
+        let n_poses = problem.poses.len();
+        let fixed = self.opts.fixed_poses.max(2);
+        let mut report = BaReport::default();
+        let finite_pose = |p: &Isometry3<f64>| {
+            p.translation.vector.iter().all(|v| v.is_finite())
+                && p.rotation.coords.iter().all(|v| v.is_finite())
+        };
+        if n_poses <= fixed || !problem.poses.iter().all(finite_pose) || problem.points.is_empty() {
+            return report;
+        }
+        for o in problem.observations.iter_mut() {
+            let bad = o.pose as usize >= n_poses
+                || o.point as usize >= problem.points.len()
+                || o.camera as usize >= cams.len()
+                || !(o.pixel.x.is_finite() && o.pixel.y.is_finite())
+                || !problem.points[o.point as usize]
+                    .iter()
+                    .all(|v| v.is_finite());
+            if bad {
+                o.inlier = false;
+            }
+        }
+        self.r.clear();
+        self.t.clear();
+        for p in &problem.poses {
+            let inv = p.inverse();
+            self.r.push(inv.rotation.to_rotation_matrix());
+            self.t.push(inv.translation.vector);
+        }
+        self.x.clear();
+        self.x.extend_from_slice(&problem.points);
+        self.group(problem);
+        if !self.enough(fixed, n_poses) {
+            return report;
+        }
+        let iterations = self.opts.iterations;
+        report.iterations = self.lm(cams, problem, fixed, iterations);
+        // Outlier rejection, then a short re-solve without them.
+        let limit2 = self.opts.outlier_px * self.opts.outlier_px;
+        let mut rejected = 0usize;
+        for o in problem.observations.iter_mut().filter(|o| o.inlier) {
+            let e2 = self.error2(cams, o).unwrap_or(f64::INFINITY);
+            if !(e2 <= limit2) {
+                o.inlier = false;
+                rejected += 1;
+            }
+        }
+        if rejected > 0 {
+            self.group(problem);
+            if self.enough(fixed, n_poses) {
+                report.iterations += self.lm(cams, problem, fixed, iterations.div_ceil(2));
+            }
+        }
+        report.outliers = rejected;
+        // Final statistics over the final inliers, before and after.
+        let (mut e0, mut e1, mut n) = (0.0, 0.0, 0usize);
+        for o in problem.observations.iter().filter(|o| o.inlier) {
+            if self.n_obs[o.point as usize] < 2 {
+                continue;
+            }
+            let Some(after) = self.error2(cams, o) else {
+                continue;
+            };
+            let before = reprojection_error2(
+                cams,
+                &problem.poses[o.pose as usize],
+                &problem.points[o.point as usize],
+                o,
+            )
+            .unwrap_or(after);
+            e0 += before;
+            e1 += after;
+            n += 1;
+        }
+        report.observations = n;
+        report.points = self.n_obs.iter().filter(|&&c| c >= 2).count();
+        if n > 0 {
+            report.initial_rms_px = (e0 / n as f64).sqrt();
+            report.final_rms_px = (e1 / n as f64).sqrt();
+        }
+        // Write back.
+        for (p, (r, t)) in problem
+            .poses
+            .iter_mut()
+            .zip(self.r.iter().zip(&self.t))
+            .skip(fixed)
+        {
+            let inv = Isometry3::from_parts(
+                Translation3::from(*t),
+                UnitQuaternion::from_rotation_matrix(r),
+            );
+            *p = inv.inverse();
+        }
+        for (l, x) in problem.points.iter_mut().enumerate() {
+            if self.n_obs[l] >= 2 {
+                *x = self.x[l];
+            }
+        }
+        report.solved = true;
+        report
+    }
+
+    /// Groups the inlier observations by point; counts them per point.
+    fn group(&mut self, problem: &BaProblem) {
+        let n_pts = problem.points.len();
+        self.n_obs.clear();
+        self.n_obs.resize(n_pts, 0);
+        for o in problem.observations.iter().filter(|o| o.inlier) {
+            self.n_obs[o.point as usize] += 1;
+        }
+        self.start.clear();
+        self.start.resize(n_pts + 1, 0);
+        for l in 0..n_pts {
+            self.start[l + 1] = self.start[l] + self.n_obs[l];
+        }
+        self.order.clear();
+        self.order.resize(self.start[n_pts] as usize, 0);
+        self.fill.clear();
+        self.fill.extend_from_slice(&self.start[..n_pts]);
+        for (i, o) in problem.observations.iter().enumerate() {
+            if o.inlier {
+                let l = o.point as usize;
+                self.order[self.fill[l] as usize] = i as u32;
+                self.fill[l] += 1;
+            }
+        }
+    }
+
+    /// At least one free pose observes a point that has two observations.
+    fn enough(&self, fixed: usize, n_poses: usize) -> bool {
+        n_poses > fixed && self.n_obs.iter().filter(|&&c| c >= 2).count() >= 3
+    }
+
+    /// Squared reprojection error of `o` at the solver's current values.
+    fn error2(&self, cams: &[BaCamera], o: &BaObservation) -> Option<f64> {
+        let p = o.pose as usize;
+        let x_rig = self.r[p] * self.x[o.point as usize] + self.t[p];
+        let (px, _) = cams[o.camera as usize].project_rig(&x_rig)?;
+        Some((px - o.pixel).norm_squared())
+    }
+
+    /// Robust cost at the trial values (`None`: some point left the images'
+    /// valid range, a worse step).
+    fn cost_try(&self, cams: &[BaCamera], problem: &BaProblem) -> f64 {
+        let delta = self.opts.loss_scale_px;
+        let mut c = 0.0;
+        for o in problem.observations.iter().filter(|o| o.inlier) {
+            if self.n_obs[o.point as usize] < 2 {
+                continue;
+            }
+            let p = o.pose as usize;
+            let x_rig = self.r_try[p] * self.x_try[o.point as usize] + self.t_try[p];
+            let p_cam =
+                cams[o.camera as usize].r_cam_rig * x_rig + cams[o.camera as usize].t_cam_rig;
+            match cams[o.camera as usize].model.project(&p_cam) {
+                Some(px) => c += self.opts.loss.eval((px - o.pixel).norm_squared(), delta).0,
+                None => c += self.opts.loss.eval(1e6, delta).0,
+            }
+        }
+        c
+    }
+
+    /// Builds the normal equations at the current values; returns the cost.
+    fn linearise(&mut self, cams: &[BaCamera], problem: &BaProblem) -> f64 {
+        let n_poses = self.r.len();
+        let n_pts = self.x.len();
+        let delta = self.opts.loss_scale_px;
+        self.u.clear();
+        self.u.resize(n_poses, Matrix6::zeros());
+        self.g_p.clear();
+        self.g_p.resize(n_poses, Vector6::zeros());
+        self.v.clear();
+        self.v.resize(n_pts, Matrix3::zeros());
+        self.g_l.clear();
+        self.g_l.resize(n_pts, Vector3::zeros());
+        self.w.clear();
+        self.w
+            .resize(problem.observations.len(), Matrix6x3::zeros());
+        self.used.clear();
+        self.used.resize(problem.observations.len(), false);
+        let mut cost = 0.0;
+        for (i, o) in problem.observations.iter().enumerate() {
+            let l = o.point as usize;
+            if !o.inlier || self.n_obs[l] < 2 {
+                continue;
+            }
+            let p = o.pose as usize;
+            let x_rig = self.r[p] * self.x[l] + self.t[p];
+            let Some((px, a)) = cams[o.camera as usize].project_rig(&x_rig) else {
+                cost += self.opts.loss.eval(1e6, delta).0;
+                continue;
+            };
+            let e = px - o.pixel;
+            let (rho, wt) = self.opts.loss.eval(e.norm_squared(), delta);
+            cost += rho;
+            let mut jp = nalgebra::Matrix2x6::zeros();
+            let skew = -x_rig.cross_matrix();
+            jp.fixed_view_mut::<2, 3>(0, 0).copy_from(&(a * skew));
+            jp.fixed_view_mut::<2, 3>(0, 3).copy_from(&a);
+            let jl = a * self.r[p].matrix();
+            self.u[p] += jp.transpose() * jp * wt;
+            self.g_p[p] += jp.transpose() * e * wt;
+            self.v[l] += jl.transpose() * jl * wt;
+            self.g_l[l] += jl.transpose() * e * wt;
+            self.w[i] = jp.transpose() * jl * wt;
+            self.used[i] = true;
+        }
+        cost
+    }
+
+    /// LM iterations; returns the accepted steps.
+    fn lm(&mut self, cams: &[BaCamera], problem: &BaProblem, fixed: usize, iterations: u32) -> u32 {
+        let n_poses = self.r.len();
+        let n_free = n_poses - fixed;
+        let dim = 6 * n_free;
+        let mut lambda = 1e-4;
+        let mut accepted = 0u32;
+        let mut cost = self.linearise(cams, problem);
+        let mut tries = 0u32;
+        while tries < iterations {
+            tries += 1;
+            // Reduced camera system.
+            if self.s.nrows() != dim {
+                self.s = DMatrix::zeros(dim, dim);
+                self.rhs = DVector::zeros(dim);
+            }
+            self.s.fill(0.0);
+            self.rhs.fill(0.0);
+            for p in fixed..n_poses {
+                let b = 6 * (p - fixed);
+                let mut u = self.u[p];
+                let floor = DAMPING_FLOOR * u.trace().max(1.0);
+                for d in 0..6 {
+                    u[(d, d)] += lambda * u[(d, d)] + floor;
+                }
+                self.s.fixed_view_mut::<6, 6>(b, b).copy_from(&u);
+                let g = -self.g_p[p];
+                self.rhs.fixed_rows_mut::<6>(b).copy_from(&g);
+            }
+            self.v_inv.clear();
+            self.v_inv.resize(self.x.len(), Matrix3::zeros());
+            self.y.clear();
+            self.y
+                .resize(problem.observations.len(), Matrix6x3::zeros());
+            for l in 0..self.x.len() {
+                if self.n_obs[l] < 2 {
+                    continue;
+                }
+                let mut v = self.v[l];
+                let floor = DAMPING_FLOOR * v.trace().max(1e-12);
+                for d in 0..3 {
+                    v[(d, d)] += lambda * v[(d, d)] + floor;
+                }
+                let Some(vi) = v.try_inverse() else {
+                    continue;
+                };
+                self.v_inv[l] = vi;
+                let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
+                for ii in a..b {
+                    let i = self.order[ii] as usize;
+                    let pi = problem.observations[i].pose as usize;
+                    if !self.used[i] || pi < fixed {
+                        continue;
+                    }
+                    let y = self.w[i] * vi;
+                    self.y[i] = y;
+                    let bi = 6 * (pi - fixed);
+                    let r = y * self.g_l[l];
+                    let mut rows = self.rhs.fixed_rows_mut::<6>(bi);
+                    rows += r;
+                    for jj in a..b {
+                        let j = self.order[jj] as usize;
+                        let pj = problem.observations[j].pose as usize;
+                        if !self.used[j] || pj < fixed {
+                            continue;
+                        }
+                        let bj = 6 * (pj - fixed);
+                        let m = y * self.w[j].transpose();
+                        let mut blk = self.s.fixed_view_mut::<6, 6>(bi, bj);
+                        blk -= m;
+                    }
+                }
+            }
+            let s = std::mem::replace(&mut self.s, DMatrix::zeros(0, 0));
+            let chol = s.clone().cholesky();
+            self.s = s;
+            let Some(chol) = chol else {
+                lambda *= 10.0;
+                continue;
+            };
+            let dp = chol.solve(&self.rhs);
+            if !dp.iter().all(|v| v.is_finite()) {
+                lambda *= 10.0;
+                continue;
+            }
+            // Trial values.
+            self.r_try.clone_from(&self.r);
+            self.t_try.clone_from(&self.t);
+            self.x_try.clone_from(&self.x);
+            for p in fixed..n_poses {
+                let d = dp.fixed_rows::<6>(6 * (p - fixed));
+                let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
+                self.r_try[p] = rot * self.r[p];
+                self.t_try[p] = rot * self.t[p] + Vector3::new(d[3], d[4], d[5]);
+            }
+            let mut step_ok = true;
+            for l in 0..self.x.len() {
+                if self.n_obs[l] < 2 {
+                    continue;
+                }
+                let mut rhs = -self.g_l[l];
+                let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
+                for ii in a..b {
+                    let i = self.order[ii] as usize;
+                    let pi = problem.observations[i].pose as usize;
+                    if !self.used[i] || pi < fixed {
+                        continue;
+                    }
+                    let d = dp.fixed_rows::<6>(6 * (pi - fixed));
+                    rhs -= self.w[i].transpose() * d;
+                }
+                let dl = self.v_inv[l] * rhs;
+                if !dl.iter().all(|v| v.is_finite()) {
+                    step_ok = false;
+                    break;
+                }
+                self.x_try[l] = self.x[l] + dl;
+            }
+            let new_cost = if step_ok {
+                self.cost_try(cams, problem)
+            } else {
+                f64::INFINITY
+            };
+            if new_cost < cost {
+                std::mem::swap(&mut self.r, &mut self.r_try);
+                std::mem::swap(&mut self.t, &mut self.t_try);
+                std::mem::swap(&mut self.x, &mut self.x_try);
+                accepted += 1;
+                let rel = (cost - new_cost) / cost.max(1e-300);
+                lambda = (lambda * 0.1).max(1e-9);
+                cost = self.linearise(cams, problem);
+                if rel < 1e-8 || dp.norm() < 1e-12 {
+                    break;
+                }
+            } else {
+                lambda *= 10.0;
+                if lambda > 1e8 {
+                    break;
+                }
+            }
+        }
+        accepted
+    }
+}
+
+/// Squared reprojection error of `o` for a pose `t_world_rig` and a world
+/// point; `None` when the point cannot be imaged.
+pub fn reprojection_error2(
+    cams: &[BaCamera],
+    t_world_rig: &Isometry3<f64>,
+    x_world: &Vector3<f64>,
+    o: &BaObservation,
+) -> Option<f64> {
+    let x_rig = t_world_rig
+        .inverse_transform_point(&(*x_world).into())
+        .coords;
+    let (px, _) = cams.get(o.camera as usize)?.project_rig(&x_rig)?;
+    Some((px - o.pixel).norm_squared())
+}
+
+/// One observation for [`refine_pose`]: a known point (in the reference
+/// frame the pose maps from) seen by `camera` at `pixel`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseObservation {
+    pub camera: u8,
+    pub point: Vector3<f64>,
+    pub pixel: Vector2<f64>,
+}
+
+/// Result of [`refine_pose`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseRefinement {
+    /// The refined `T_rig_ref` (maps reference-frame points into the rig).
+    pub t_rig_ref: Isometry3<f64>,
+    pub initial_rms_px: f64,
+    pub final_rms_px: f64,
+    /// Observations within `outlier_px` at the end.
+    pub inliers: usize,
+}
+
+/// Fewest inliers [`refine_pose`] accepts.
+pub const MIN_POSE_OBSERVATIONS: usize = 12;
+
+/// Motion-only refinement: the 6-DoF pose `T_rig_ref` minimising the robust
+/// reprojection cost of known points (same cost and left perturbation as the
+/// window, only the 6x6 pose block), by LM from `t_rig_ref`. Observations
+/// above `opts.outlier_px` after the first iterations are ignored. No
+/// allocation. `None` with too few usable observations or a non-finite
+/// result.
+pub fn refine_pose(
+    cams: &[BaCamera],
+    t_rig_ref: &Isometry3<f64>,
+    obs: &[PoseObservation],
+    opts: &BaOptions,
+) -> Option<PoseRefinement> {
+    let delta = opts.loss_scale_px;
+    let limit2 = opts.outlier_px * opts.outlier_px;
+    let mut r = t_rig_ref.rotation.to_rotation_matrix();
+    let mut t = t_rig_ref.translation.vector;
+    // cost, H, g at (r, t); `gate`: drop errors above the outlier limit.
+    let eval = |r: &Rotation3<f64>, t: &Vector3<f64>, gate: bool, jac: bool| {
+        let (mut h, mut g) = (Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
+        let (mut cost, mut n, mut sq) = (0.0, 0usize, 0.0);
+        for o in obs {
+            let Some(cam) = cams.get(o.camera as usize) else {
+                continue;
+            };
+            let x_rig = r * o.point + t;
+            let Some((px, a)) = cam.project_rig(&x_rig) else {
+                continue;
+            };
+            let e = px - o.pixel;
+            let e2 = e.norm_squared();
+            if !e2.is_finite() || (gate && e2 > limit2) {
+                continue;
+            }
+            let (rho, wt) = opts.loss.eval(e2, delta);
+            cost += rho;
+            sq += e2;
+            n += 1;
+            if jac {
+                let mut jp = nalgebra::Matrix2x6::zeros();
+                jp.fixed_view_mut::<2, 3>(0, 0)
+                    .copy_from(&(a * -x_rig.cross_matrix()));
+                jp.fixed_view_mut::<2, 3>(0, 3).copy_from(&a);
+                h += jp.transpose() * jp * wt;
+                g += jp.transpose() * e * wt;
+            }
+        }
+        (cost, n, sq, h, g)
+    };
+    let (_, n0, sq0, _, _) = eval(&r, &t, false, false);
+    if n0 < MIN_POSE_OBSERVATIONS {
+        return None;
+    }
+    let initial_rms_px = (sq0 / n0 as f64).sqrt();
+    let mut lambda = 1e-4;
+    let iterations = opts.iterations.max(1) * 2;
+    let mut gate = false;
+    let (mut cost, _, _, mut h, mut g) = eval(&r, &t, gate, true);
+    for it in 0..iterations {
+        if it == 2 && !gate {
+            // Gate the outliers once the pose has settled.
+            gate = true;
+            (cost, _, _, h, g) = eval(&r, &t, gate, true);
+        }
+        let mut hd = h;
+        for d in 0..6 {
+            hd[(d, d)] += lambda * hd[(d, d)] + 1e-12;
+        }
+        let Some(ch) = hd.cholesky() else {
+            lambda *= 10.0;
+            continue;
+        };
+        let d = ch.solve(&-g);
+        if !d.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
+        let r_new = rot * r;
+        let t_new = rot * t + Vector3::new(d[3], d[4], d[5]);
+        let (c_new, n_new, _, h_new, g_new) = eval(&r_new, &t_new, gate, true);
+        if c_new < cost && n_new >= MIN_POSE_OBSERVATIONS {
+            let rel = (cost - c_new) / cost.max(1e-300);
+            (r, t, cost, h, g) = (r_new, t_new, c_new, h_new, g_new);
+            lambda = (lambda * 0.1).max(1e-9);
+            if rel < 1e-10 && gate {
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e8 {
+                break;
+            }
+        }
+    }
+    let (_, n, sq, _, _) = eval(&r, &t, true, false);
+    if n < MIN_POSE_OBSERVATIONS {
+        return None;
+    }
+    let t_rig_ref = Isometry3::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_rotation_matrix(&r),
+    );
+    let finite = t_rig_ref.translation.vector.iter().all(|v| v.is_finite())
+        && t_rig_ref.rotation.coords.iter().all(|v| v.is_finite());
+    finite.then_some(PoseRefinement {
+        t_rig_ref,
+        initial_rms_px,
+        final_rms_px: (sq / n as f64).sqrt(),
+        inliers: n,
+    })
+}
+
+/// A synthetic window: `n_kf` rig poses along a gentle curve, `n_pts`
+/// points around (walls of a hallway), each seen by every keyframe
+/// camera that images it, with Gaussian pixel noise `noise_px`. For tests and
+/// benches.
+pub fn synthetic_window(
+    cams: &[BaCamera],
+    n_kf: usize,
+    n_pts: usize,
+    noise_px: f64,
+    seed: u64,
+) -> BaProblem {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, noise_px.max(1e-300)).unwrap();
+    let mut prob = BaProblem::default();
+    for i in 0..n_kf {
+        let s = i as f64 * 0.3;
+        let rot = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.02 * i as f64, 0.01));
+        prob.poses.push(Isometry3::from_parts(
+            Translation3::new(0.05 * s * s, 0.02 * s, s),
+            rot,
+        ));
+    }
+    while prob.points.len() < n_pts {
+        let x: Vector3<f64> = Vector3::new(
+            rng.gen_range(-6.0..6.0),
+            rng.gen_range(-3.0..3.0),
+            rng.gen_range(-4.0..10.0),
+        );
+        if (x.x.abs() < 1.5 && x.y.abs() < 1.0) || x.norm() < 1.0 {
+            continue;
+        }
+        let l = prob.points.len() as u32;
+        let mut obs = Vec::new();
+        for (p, pose) in prob.poses.iter().enumerate() {
+            let x_rig = pose.inverse_transform_point(&x.into()).coords;
+            for (k, c) in cams.iter().enumerate() {
+                let p_cam = c.r_cam_rig * x_rig + c.t_cam_rig;
+                if let Some(px) = c.model.project(&p_cam) {
+                    if c.model.in_image(&px) {
+                        let n = Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
+                        obs.push(BaObservation {
+                            pose: p as u32,
+                            point: l,
+                            camera: k as u8,
+                            pixel: px + if noise_px > 0.0 { n } else { Vector2::zeros() },
+                            inlier: true,
+                        });
+                    }
+                }
+            }
+        }
+        if obs.len() >= 2 {
+            prob.points.push(x);
+            prob.observations.extend(obs);
+        }
+    }
+    prob
+}
+
+/// Moves every pose but the `fixed` oldest (up to `pose_m` metres, 2 % of
+/// that in radians) and every point (up to `point_m`): a BA's start.
+pub fn perturb_window(prob: &mut BaProblem, fixed: usize, pose_m: f64, point_m: f64, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v = |s: f64| {
+        Vector3::new(
+            rng.gen_range(-s..s),
+            rng.gen_range(-s..s),
+            rng.gen_range(-s..s),
+        )
+    };
+    for p in prob.poses.iter_mut().skip(fixed) {
+        let d = Isometry3::from_parts(
+            Translation3::from(v(pose_m)),
+            UnitQuaternion::from_scaled_axis(v(pose_m * 0.02)),
+        );
+        *p = d * *p;
+    }
+    for x in prob.points.iter_mut() {
+        *x += v(point_m);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn cams() -> Vec<BaCamera> {
+        BaCamera::from_rig(&Rig::builtin_uav())
+    }
+
+    fn rms_all(cams: &[BaCamera], prob: &BaProblem) -> f64 {
+        let (mut s, mut n) = (0.0, 0usize);
+        for o in prob.observations.iter().filter(|o| o.inlier) {
+            if let Some(e2) = reprojection_error2(
+                cams,
+                &prob.poses[o.pose as usize],
+                &prob.points[o.point as usize],
+                o,
+            ) {
+                s += e2;
+                n += 1;
+            }
+        }
+        (s / n.max(1) as f64).sqrt()
+    }
+
+    #[test]
+    fn jacobians_match_finite_differences() {
+        let cams = cams();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut checked = 0;
+        for _ in 0..2000 {
+            let r = Rotation3::new(Vector3::new(
+                rng.gen_range(-0.3..0.3),
+                rng.gen_range(-0.3..0.3),
+                rng.gen_range(-0.3..0.3),
+            ));
+            let t = Vector3::new(
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+            );
+            let x = Vector3::new(
+                rng.gen_range(-5.0..5.0),
+                rng.gen_range(-5.0..5.0),
+                rng.gen_range(-5.0..5.0),
+            );
+            let k = rng.gen_range(0..cams.len());
+            let f = |r: &Rotation3<f64>, t: &Vector3<f64>, x: &Vector3<f64>| {
+                cams[k].project_rig(&(r * x + t)).map(|p| p.0)
+            };
+            let x_rig = r * x + t;
+            let Some((_, a)) = cams[k].project_rig(&x_rig) else {
+                continue;
+            };
+            if f(&r, &t, &x).is_none_or(|p| !cams[k].model.in_image(&p)) {
+                continue;
+            }
+            let jp_rot = a * -x_rig.cross_matrix();
+            let jl = a * r.matrix();
+            let h = 1e-6;
+            for d in 0..3 {
+                let mut e = Vector3::zeros();
+                e[d] = h;
+                // Rotation (left perturbation).
+                let (rp, rm) = (Rotation3::new(e) * r, Rotation3::new(-e) * r);
+                let (tp, tm) = (Rotation3::new(e) * t, Rotation3::new(-e) * t);
+                let (Some(p1), Some(p2)) = (f(&rp, &tp, &x), f(&rm, &tm, &x)) else {
+                    continue;
+                };
+                let num = (p1 - p2) / (2.0 * h);
+                let ana = jp_rot.column(d);
+                assert!(
+                    (num - ana).norm() < 1e-4 * (1.0 + ana.norm()),
+                    "rot {d}: {num} vs {ana}"
+                );
+                // Translation.
+                let (Some(p1), Some(p2)) = (f(&r, &(t + e), &x), f(&r, &(t - e), &x)) else {
+                    continue;
+                };
+                let num = (p1 - p2) / (2.0 * h);
+                assert!((num - a.column(d)).norm() < 1e-4 * (1.0 + a.column(d).norm()));
+                // Point.
+                let (Some(p1), Some(p2)) = (f(&r, &t, &(x + e)), f(&r, &t, &(x - e))) else {
+                    continue;
+                };
+                let num = (p1 - p2) / (2.0 * h);
+                assert!((num - jl.column(d)).norm() < 1e-4 * (1.0 + jl.column(d).norm()));
+            }
+            checked += 1;
+        }
+        assert!(checked > 30, "{checked}");
+    }
+
+    #[test]
+    fn noise_free_window_converges_to_the_truth() {
+        let cams = cams();
+        let truth = synthetic_window(&cams, 8, 300, 0.0, 1);
+        let mut prob = truth.clone();
+        perturb_window(&mut prob, 2, 0.05, 0.1, 2);
+        let before = rms_all(&cams, &prob);
+        let mut ba = BundleAdjuster::new(BaOptions {
+            iterations: 30,
+            ..BaOptions::default()
+        });
+        let rep = ba.solve(&cams, &mut prob);
+        assert!(rep.solved, "{rep:?}");
+        let after = rms_all(&cams, &prob);
+        assert!(
+            before > 1.0 && after < 1e-6,
+            "{before} -> {after} ({rep:?})"
+        );
+        for (p, q) in prob.poses.iter().zip(&truth.poses) {
+            assert!((p.translation.vector - q.translation.vector).norm() < 1e-6);
+            assert!(p.rotation.angle_to(&q.rotation) < 1e-7);
+        }
+        let worst = prob
+            .points
+            .iter()
+            .zip(&truth.points)
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-4, "{worst}");
+        // The fixed poses did not move.
+        assert_eq!(prob.poses[0], truth.poses[0]);
+        assert_eq!(prob.poses[1], truth.poses[1]);
+    }
+
+    #[test]
+    fn noise_lowers_the_error_and_a_gross_outlier_is_rejected() {
+        let cams = cams();
+        let truth = synthetic_window(&cams, 10, 400, 0.5, 3);
+        let mut prob = truth.clone();
+        // Noisy observations of the true geometry; perturb the estimates.
+        perturb_window(&mut prob, 2, 0.03, 0.05, 4);
+        // One gross outlier.
+        prob.observations[17].pixel += Vector2::new(40.0, -25.0);
+        let before = rms_all(&cams, &prob);
+        let mut ba = BundleAdjuster::new(BaOptions::default());
+        let rep = ba.solve(&cams, &mut prob);
+        assert!(rep.solved);
+        assert!(!prob.observations[17].inlier, "{rep:?}");
+        assert!(rep.outliers >= 1 && rep.outliers < 20, "{rep:?}");
+        let after = rms_all(&cams, &prob);
+        assert!(after < 0.75 && after < 0.2 * before, "{before} -> {after}");
+        assert!(rep.final_rms_px < rep.initial_rms_px);
+        // Poses near the truth (0.5 px noise): millimetres.
+        for (p, q) in prob.poses.iter().zip(&truth.poses) {
+            assert!((p.translation.vector - q.translation.vector).norm() < 0.01);
+        }
+    }
+
+    #[test]
+    fn degenerate_windows_do_not_diverge_or_panic() {
+        let cams = cams();
+        let mut ba = BundleAdjuster::new(BaOptions::default());
+        // One pose; two poses (both fixed); no points.
+        let truth = synthetic_window(&cams, 6, 100, 0.3, 6);
+        for n in [1usize, 2] {
+            let mut p = truth.clone();
+            p.poses.truncate(n);
+            p.observations.retain(|o| (o.pose as usize) < n);
+            let before = p.clone();
+            assert!(!ba.solve(&cams, &mut p).solved);
+            assert_eq!(p.poses, before.poses);
+        }
+        let mut empty = BaProblem {
+            poses: truth.poses.clone(),
+            ..BaProblem::default()
+        };
+        assert!(!ba.solve(&cams, &mut empty).solved);
+        // Too few points.
+        let mut few = truth.clone();
+        few.observations.retain(|o| o.point < 2);
+        assert!(!ba.solve(&cams, &mut few).solved);
+        assert_eq!(few.poses, truth.poses);
+        // Every point at (near) infinity: the poses must not run away.
+        let mut far = truth.clone();
+        for x in far.points.iter_mut() {
+            *x *= 1e6;
+        }
+        for o in far.observations.iter_mut() {
+            let x = far.points[o.point as usize];
+            let pose = far.poses[o.pose as usize];
+            let x_rig = pose.inverse_transform_point(&x.into()).coords;
+            let c = &cams[o.camera as usize];
+            match c.model.project(&(c.r_cam_rig * x_rig + c.t_cam_rig)) {
+                Some(px) => o.pixel = px,
+                None => o.inlier = false,
+            }
+        }
+        let rep = ba.solve(&cams, &mut far);
+        for (p, q) in far.poses.iter().zip(&truth.poses) {
+            assert!(p.translation.vector.iter().all(|v| v.is_finite()));
+            assert!(
+                (p.translation.vector - q.translation.vector).norm() < 0.5,
+                "{rep:?}"
+            );
+        }
+        // NaN input.
+        let mut nan = truth.clone();
+        nan.points[3] = Vector3::new(f64::NAN, 0.0, 1.0);
+        nan.observations[0].pixel.x = f64::NAN;
+        let rep = ba.solve(&cams, &mut nan);
+        assert!(rep.solved);
+        assert!(nan
+            .poses
+            .iter()
+            .all(|p| p.translation.vector.iter().all(|v| v.is_finite())));
+        // Bad indices.
+        let mut bad = truth.clone();
+        bad.observations[0].pose = 99;
+        bad.observations[1].camera = 9;
+        let _ = ba.solve(&cams, &mut bad);
+    }
+
+    #[test]
+    fn motion_only_refinement_recovers_a_pose() {
+        let cams = cams();
+        let truth = synthetic_window(&cams, 3, 300, 0.0, 8);
+        let p = 2usize;
+        let obs: Vec<PoseObservation> = truth
+            .observations
+            .iter()
+            .filter(|o| o.pose as usize == p)
+            .map(|o| PoseObservation {
+                camera: o.camera,
+                point: truth.points[o.point as usize],
+                pixel: o.pixel,
+            })
+            .collect();
+        let gt = truth.poses[p].inverse();
+        let start = Isometry3::from_parts(
+            Translation3::new(0.05, -0.03, 0.04),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.01, -0.01, 0.005)),
+        ) * gt;
+        let opts = BaOptions::default();
+        let r = refine_pose(&cams, &start, &obs, &opts).unwrap();
+        assert!(
+            (r.t_rig_ref.translation.vector - gt.translation.vector).norm() < 1e-8,
+            "{r:?}"
+        );
+        assert!(r.final_rms_px < 1e-6 && r.initial_rms_px > 1.0);
+        // With outliers among the observations.
+        let mut bad = obs.clone();
+        for o in bad.iter_mut().step_by(10) {
+            o.pixel += Vector2::new(30.0, 20.0);
+        }
+        let r = refine_pose(&cams, &start, &bad, &opts).unwrap();
+        assert!(
+            (r.t_rig_ref.translation.vector - gt.translation.vector).norm() < 1e-6,
+            "{r:?}"
+        );
+        // Too few observations.
+        assert!(refine_pose(&cams, &start, &obs[..5], &opts).is_none());
+    }
+}

@@ -75,6 +75,10 @@ pub struct ReplayArgs {
     /// (`[publish.ipc]`).
     #[arg(long)]
     pub ipc: bool,
+    /// Turns the bundle adjustment off (`[estimator.ba] enabled = false`),
+    /// for comparison.
+    #[arg(long)]
+    pub no_ba: bool,
 }
 
 /// A pose sink that advances the progress bar.
@@ -114,6 +118,9 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
         Some(p) => Config::load(p)?,
         None => Config::with_rig(RigConfig::builtin_uav()),
     };
+    if args.no_ba {
+        cfg.estimator.ba.enabled = false;
+    }
     let report = match &args.bag {
         Some(path) => {
             let source = BagSource::open(path)?;
@@ -242,6 +249,22 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
         r.latency_ms.p99,
         r.latency_ms.max
     ));
+    if let Some(b) = &r.ba {
+        s.push_str(&format!(
+            "bundle adjustment: {} solves applied of {} handed over ({} keyframes coalesced), \
+             mean solve {:.1} ms; last: {} points, rms {:.2} -> {:.2} px, {} outliers; \
+             {} frame sets refined\n",
+            b.applied,
+            b.submitted,
+            b.coalesced,
+            b.total_solve_ms / (b.applied.max(1) as f64),
+            b.last.points,
+            b.last.initial_rms_px,
+            b.last.final_rms_px,
+            b.last.outliers,
+            r.odometry.refined
+        ));
+    }
     match r.path_length_m {
         Some(len) => s.push_str(&format!(
             "accuracy vs ground truth (after a 7-DoF similarity alignment): ATE {} m RMSE = {} % \

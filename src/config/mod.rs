@@ -147,6 +147,8 @@ pub struct EstimatorConfig {
     pub initial_baseline_m: f64,
     /// Seed of the RANSAC sampler (deterministic runs).
     pub seed: u64,
+    /// `[estimator.ba]`: sliding-window bundle adjustment.
+    pub ba: crate::pipeline::bundle::BaConfig,
 }
 
 impl Default for EstimatorConfig {
@@ -161,6 +163,7 @@ impl Default for EstimatorConfig {
             min_inliers: 30,
             initial_baseline_m: 1.0,
             seed: 42,
+            ba: Default::default(),
         }
     }
 }

@@ -162,6 +162,9 @@ pub struct BaOptions {
     pub outlier_px: f64,
     /// Oldest poses held fixed (gauge and scale), at least 2.
     pub fixed_poses: usize,
+    /// Hold only the distance of the last of the `fixed_poses` from the
+    /// oldest one (the scale), not its rotation and direction.
+    pub distance_gauge: bool,
 }
 
 impl Default for BaOptions {
@@ -172,6 +175,7 @@ impl Default for BaOptions {
             loss_scale_px: 1.0,
             outlier_px: 3.0,
             fixed_poses: 2,
+            distance_gauge: true,
         }
     }
 }
@@ -306,11 +310,18 @@ impl BundleAdjuster {
         self.x.clear();
         self.x.extend_from_slice(&problem.points);
         self.group(problem);
+        // Poses from `first_free` on move; `fixed - 1` keeps its distance
+        // from pose 0 with the distance gauge.
+        let first_free = if self.opts.distance_gauge {
+            fixed - 1
+        } else {
+            fixed
+        };
         if !self.enough(fixed, n_poses) {
             return report;
         }
         let iterations = self.opts.iterations;
-        report.iterations = self.lm(cams, problem, fixed, iterations);
+        report.iterations = self.lm(cams, problem, first_free, iterations);
         // Outlier rejection, then a short re-solve without them.
         let limit2 = self.opts.outlier_px * self.opts.outlier_px;
         let mut rejected = 0usize;
@@ -324,7 +335,7 @@ impl BundleAdjuster {
         if rejected > 0 {
             self.group(problem);
             if self.enough(fixed, n_poses) {
-                report.iterations += self.lm(cams, problem, fixed, iterations.div_ceil(2));
+                report.iterations += self.lm(cams, problem, first_free, iterations.div_ceil(2));
             }
         }
         report.outliers = rejected;
@@ -359,7 +370,7 @@ impl BundleAdjuster {
             .poses
             .iter_mut()
             .zip(self.r.iter().zip(&self.t))
-            .skip(fixed)
+            .skip(first_free)
         {
             let inv = Isometry3::from_parts(
                 Translation3::from(*t),
@@ -492,6 +503,16 @@ impl BundleAdjuster {
         let mut lambda = 1e-4;
         let mut accepted = 0u32;
         let mut cost = self.linearise(cams, problem);
+        // Distance gauge: pose `fixed` keeps |c_fixed - c_0| (c = -R^T t;
+        // the left rotation perturbation keeps c, so only dv moves it:
+        // dc = -R^T dv). A stiff penalty on the radial part of dv keeps the
+        // system regular, a projection after each step keeps it exact.
+        let centre = |r: &Rotation3<f64>, t: &Vector3<f64>| -(r.inverse() * t);
+        let gauge = (self.opts.distance_gauge && fixed >= 1 && fixed < n_poses).then(|| {
+            let c0 = centre(&self.r[0], &self.t[0]);
+            let dist = (centre(&self.r[fixed], &self.t[fixed]) - c0).norm();
+            (c0, dist)
+        });
         let mut tries = 0u32;
         while tries < iterations {
             tries += 1;
@@ -508,6 +529,14 @@ impl BundleAdjuster {
                 let floor = DAMPING_FLOOR * u.trace().max(1.0);
                 for d in 0..6 {
                     u[(d, d)] += lambda * u[(d, d)] + floor;
+                }
+                if let (Some((c0, dist)), true) = (gauge, p == fixed) {
+                    if dist > 1e-9 {
+                        let d = self.r[p] * (centre(&self.r[p], &self.t[p]) - c0) / dist;
+                        let stiff = 1e8 * u.trace().max(1.0);
+                        let mut vv = u.fixed_view_mut::<3, 3>(3, 3);
+                        vv += d * d.transpose() * stiff;
+                    }
                 }
                 self.s.fixed_view_mut::<6, 6>(b, b).copy_from(&u);
                 let g = -self.g_p[p];
@@ -578,6 +607,15 @@ impl BundleAdjuster {
                 let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
                 self.r_try[p] = rot * self.r[p];
                 self.t_try[p] = rot * self.t[p] + Vector3::new(d[3], d[4], d[5]);
+            }
+            if let Some((c0, dist)) = gauge {
+                let p = fixed;
+                let c = centre(&self.r_try[p], &self.t_try[p]) - c0;
+                let n = c.norm();
+                if dist > 1e-9 && n > 1e-9 {
+                    let c = c0 + c * (dist / n);
+                    self.t_try[p] = -(self.r_try[p] * c);
+                }
             }
             let mut step_ok = true;
             for l in 0..self.x.len() {
@@ -983,9 +1021,22 @@ mod tests {
             .map(|(a, b)| (a - b).norm())
             .fold(0.0, f64::max);
         assert!(worst < 1e-4, "{worst}");
-        // The fixed poses did not move.
+        // The gauge: pose 0 fixed, pose 1 at its distance from pose 0.
         assert_eq!(prob.poses[0], truth.poses[0]);
-        assert_eq!(prob.poses[1], truth.poses[1]);
+        let dist =
+            |p: &BaProblem| (p.poses[1].translation.vector - p.poses[0].translation.vector).norm();
+        assert!((dist(&prob) - dist(&truth)).abs() < 1e-12);
+        // Both fixed without the distance gauge; a perturbed pose 1 stays.
+        let mut prob = truth.clone();
+        perturb_window(&mut prob, 1, 0.05, 0.1, 3);
+        let start = prob.poses[1];
+        let mut ba = BundleAdjuster::new(BaOptions {
+            iterations: 30,
+            distance_gauge: false,
+            ..BaOptions::default()
+        });
+        assert!(ba.solve(&cams, &mut prob).solved);
+        assert_eq!(prob.poses[..2], [truth.poses[0], start]);
     }
 
     #[test]

@@ -51,6 +51,7 @@
 //! [`integrate`]: crate::geometry::scale::integrate
 
 pub mod bag_source;
+pub mod bundle;
 pub mod calibrate;
 pub mod covariance;
 pub mod eval;

@@ -48,8 +48,9 @@
 // `!(a > b)` is deliberate throughout: it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use nalgebra::{Isometry3, Matrix6, Vector3};
+use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3};
 
+use super::bundle::{BaStats, BaWindow};
 use super::covariance::{inflate, propagate, relative_covariance, upper_triangle};
 use super::frontend::CameraFeatures;
 use super::options::{OdometryConfig, PipelineOptions, ScaleMethod};
@@ -58,6 +59,7 @@ use super::structure::{
 };
 use super::{PoseEstimate, PoseStatus, MAX_CAMERAS};
 use crate::config::Rig;
+use crate::geometry::ba::{refine_pose, PoseObservation};
 use crate::geometry::rig_motion::{RigMotion, RigMotionEstimator};
 use crate::geometry::scale::{integrate, scale_ratio};
 use crate::geometry::{angle_between_deg, RelPose};
@@ -103,6 +105,8 @@ struct Keyframe {
     cams: Vec<Vec<KfFeature>>,
     num_features: usize,
     num_points: usize,
+    /// Id in the bundle-adjustment window (0: none).
+    ba_id: u64,
 }
 
 impl Keyframe {
@@ -114,6 +118,7 @@ impl Keyframe {
             cams: (0..n_cams).map(|_| Vec::with_capacity(capacity)).collect(),
             num_features: 0,
             num_points: 0,
+            ba_id: 0,
         }
     }
 }
@@ -129,6 +134,8 @@ pub struct OdometryStats {
     pub pure_rotations: u64,
     /// Frame sets whose scale came from the constant-speed fallback.
     pub scale_fallbacks: u64,
+    /// Frame sets whose pose the motion-only refinement set.
+    pub refined: u64,
 }
 
 /// The estimation stage's state (see module doc).
@@ -165,7 +172,15 @@ pub struct Odometry {
     obs: Vec<(f64, f64)>,
     xs: Vec<Vector3<f64>>,
     ys: Vec<Vector3<f64>>,
+    /// Bundle adjustment (`[estimator.ba]`), when enabled.
+    ba: Option<BaWindow>,
+    rig: Rig,
+    pose_obs: Vec<PoseObservation>,
 }
+
+/// Largest difference between the refined and the epipolar translation
+/// accepted, as a fraction of the keyframe distance (plus 2 cm).
+const MAX_REFINE_SHIFT: f64 = 0.3;
 
 /// The scale of one frame set and how it was obtained.
 #[derive(Debug, Clone, Copy)]
@@ -212,6 +227,30 @@ impl Odometry {
             obs: Vec::with_capacity(cap),
             xs: Vec::with_capacity(cap),
             ys: Vec::with_capacity(cap),
+            ba: opts
+                .estimator
+                .ba
+                .enabled
+                .then(|| BaWindow::new(&opts.estimator.ba, rig)),
+            rig: rig.clone(),
+            pose_obs: Vec::with_capacity(cap),
+        }
+    }
+
+    /// The bundle-adjustment window, when enabled.
+    pub fn bundle_adjustment(&mut self) -> Option<&mut BaWindow> {
+        self.ba.as_mut()
+    }
+
+    /// Counters of the bundle adjustment, when enabled.
+    pub fn ba_stats(&self) -> Option<BaStats> {
+        self.ba.as_ref().map(|b| b.stats())
+    }
+
+    /// Solves in place again (ends a BA thread's channels).
+    pub fn disconnect_ba(&mut self) {
+        if let Some(b) = self.ba.as_mut() {
+            b.disconnect(&self.rig);
         }
     }
 
@@ -233,6 +272,9 @@ impl Odometry {
         self.failures = 0;
         self.reset_counter = 0;
         self.stats = OdometryStats::default();
+        if let Some(b) = self.ba.as_mut() {
+            b.reset();
+        }
     }
 
     /// Processes one frame set (`cams[k]` is camera `k`; missing or `!ok`
@@ -244,6 +286,7 @@ impl Odometry {
         cams: &[CameraFeatures],
     ) -> PoseEstimate {
         self.stats.frames += 1;
+        self.poll_ba();
         if !self.has_kf {
             return self.try_start(sequence, timestamp_ns, cams);
         }
@@ -313,6 +356,18 @@ impl Odometry {
         self.kf.cov = self.last_cov;
         self.kf.num_features = n;
         self.kf.num_points = 0;
+        self.kf.ba_id = 0;
+        if let Some(b) = self.ba.as_mut() {
+            b.reset();
+            let kf = &self.kf;
+            self.kf.ba_id = b.add_keyframe(
+                &kf.t_world_rig,
+                kf.cams
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(k, c)| c.iter().map(move |f| (k, f.id, &f.bearing, None))),
+            );
+        }
         self.has_kf = true;
         self.scale_known = false;
         self.failures = 0;
@@ -338,6 +393,9 @@ impl Odometry {
             self.failures = 0;
             self.reset_counter += 1;
             self.stats.resets += 1;
+            if let Some(b) = self.ba.as_mut() {
+                b.reset();
+            }
         }
         self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0)
     }
@@ -475,7 +533,15 @@ impl Odometry {
             self.stats.pure_rotations += 1;
         }
 
-        let pose_c = integrate(&self.kf.t_world_rig, &m.pose, sc.scale);
+        // Motion-only refinement against the keyframe's points.
+        let (mut rel, mut scale) = (m.pose, sc.scale);
+        if sc.observed && !m.pure_rotation {
+            if let Some((p, s)) = self.refine_frame(&m.pose, sc.scale) {
+                (rel, scale) = (p, s);
+                self.stats.refined += 1;
+            }
+        }
+        let pose_c = integrate(&self.kf.t_world_rig, &rel, scale);
         let mut cov_rel = relative_covariance(&m.information, m.num_inliers, self.threshold_rad);
         for i in 0..3 {
             cov_rel[(i, i)] += MODEL_ROT_SIGMA_RAD * MODEL_ROT_SIGMA_RAD;
@@ -487,8 +553,8 @@ impl Odometry {
         let cov_c = propagate(
             &self.kf.cov,
             &self.kf.t_world_rig,
-            &m.pose,
-            sc.scale,
+            &rel,
+            scale,
             scale_var,
             &cov_rel,
         );
@@ -496,12 +562,12 @@ impl Odometry {
         self.last_cov = cov_c;
 
         if promote {
-            self.make_keyframe(cams, &m.pose, sc.scale, m.pure_rotation, timestamp_ns);
+            self.make_keyframe(cams, &rel, scale, m.pure_rotation, timestamp_ns);
             if first_pair {
                 self.scale_known = true;
             }
             if !m.pure_rotation && !sc.fallback && dt_s > 0.0 {
-                self.speed_m_s = Some(sc.scale / dt_s);
+                self.speed_m_s = Some(scale / dt_s);
             }
         }
         Some(self.pose_estimate(sequence, timestamp_ns, status, m.num_inliers, cameras_used))
@@ -710,6 +776,112 @@ impl Odometry {
         self.next.num_points = n_pts;
         std::mem::swap(&mut self.kf, &mut self.next);
         self.stats.keyframes += 1;
+        self.kf.ba_id = 0;
+        if let Some(b) = self.ba.as_mut() {
+            let kf = &self.kf;
+            self.kf.ba_id = b.add_keyframe(
+                &kf.t_world_rig,
+                kf.cams.iter().enumerate().flat_map(|(k, c)| {
+                    c.iter()
+                        .map(move |f| (k, f.id, &f.bearing, f.var.is_finite().then_some(&f.point)))
+                }),
+            );
+            b.submit();
+        }
+    }
+
+    /// Motion-only refinement of `(pose, scale)` (K -> c) against the
+    /// keyframe's points seen by the inliers (`geometry::ba::refine_pose`);
+    /// `None` when disabled, with too few points, or when the result strays
+    /// from the epipolar estimate by more than [`MAX_REFINE_SHIFT`].
+    fn refine_frame(&mut self, pose: &RelPose, scale: f64) -> Option<(RelPose, f64)> {
+        let ba = self.ba.as_ref()?;
+        if !ba.config().refine_frames || self.kf.num_points < 2 * MIN_OBSERVATIONS {
+            return None;
+        }
+        let cams = ba.cameras();
+        self.pose_obs.clear();
+        for j in 0..self.b_k.len() {
+            if !self.mask[j] {
+                continue;
+            }
+            let k = usize::from(self.cam_idx[j]);
+            let f = &self.kf.cams[k][self.kf_ref[j] as usize];
+            if !f.var.is_finite() {
+                continue;
+            }
+            let Some(px) = cams.get(k).and_then(|c| c.pixel_of_bearing(&self.b_c[j])) else {
+                continue;
+            };
+            self.pose_obs.push(PoseObservation {
+                camera: k as u8,
+                point: f.point,
+                pixel: px,
+            });
+        }
+        let t0 = Isometry3::from_parts(
+            Translation3::from(pose.translation * scale),
+            UnitQuaternion::from_rotation_matrix(&pose.rotation),
+        );
+        let r = refine_pose(cams, &t0, &self.pose_obs, &ba.config().options())?;
+        let t = r.t_rig_ref.translation.vector;
+        let s = t.norm();
+        if !(s > 1e-6) || !((t - t0.translation.vector).norm() <= MAX_REFINE_SHIFT * scale + 0.02) {
+            return None;
+        }
+        Some((
+            RelPose {
+                rotation: r.t_rig_ref.rotation.to_rotation_matrix(),
+                translation: t / s,
+            },
+            s,
+        ))
+    }
+
+    /// Applies a landed bundle-adjustment result (`bundle` module doc): the
+    /// correction of the current keyframe and the last pose, and the
+    /// adjusted points into the keyframe's structure.
+    fn poll_ba(&mut self) {
+        let Some(b) = self.ba.as_mut() else {
+            return;
+        };
+        let Some(job) = b.poll() else {
+            return;
+        };
+        let Some(c) = b.apply(job) else {
+            return;
+        };
+        let st = b.stats();
+        tracing::debug!(
+            rms_before_px = st.last.initial_rms_px,
+            rms_after_px = st.last.final_rms_px,
+            iterations = st.last.iterations,
+            outliers = st.last.outliers,
+            points = st.last.points,
+            correction_m = st.last_correction_m,
+            solve_ms = st.last_solve_ms,
+            observations = st.last.observations,
+            "bundle adjustment applied"
+        );
+        if !self.has_kf || self.kf.ba_id < c.newest_id || self.kf.ba_id == 0 {
+            return;
+        }
+        self.kf.t_world_rig = if self.kf.ba_id == c.newest_id {
+            c.newest_pose
+        } else {
+            c.c_world * self.kf.t_world_rig
+        };
+        self.last_pose = c.c_world * self.last_pose;
+        if b.config().update_structure {
+            let inv = self.kf.t_world_rig.inverse();
+            for (k, cam) in self.kf.cams.iter_mut().enumerate() {
+                for f in cam.iter_mut().filter(|f| f.var.is_finite()) {
+                    if let Some(x) = b.adjusted_point(k, f.id, c.seq) {
+                        f.point = (inv * Point3::from(x)).coords;
+                    }
+                }
+            }
+        }
     }
 
     /// Points of the current keyframe (for diagnostics and tests).

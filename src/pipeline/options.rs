@@ -227,6 +227,9 @@ pub struct ThreadsConfig {
     /// CPU of the publish thread; unset: any CPU.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cpu_publish: Option<u32>,
+    /// CPU of the bundle-adjustment thread; unset: any CPU.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu_bundle_adjustment: Option<u32>,
     /// SCHED_FIFO priority (1..=99) of the source thread; 0: normal scheduling.
     pub rt_priority_source: u32,
     /// Same for every tracking worker.
@@ -235,6 +238,9 @@ pub struct ThreadsConfig {
     pub rt_priority_estimation: u32,
     /// Same for the publish thread.
     pub rt_priority_publish: u32,
+    /// Same for the bundle-adjustment thread (keep it below the estimation
+    /// thread's: it must never delay a pose).
+    pub rt_priority_bundle_adjustment: u32,
     /// Lock the process's memory (`mlockall`): no page faults on the
     /// real-time path. Needs `LimitMEMLOCK` (the systemd unit sets it).
     pub lock_memory: bool,
@@ -254,10 +260,12 @@ impl Default for ThreadsConfig {
             cpu_source: None,
             cpu_estimation: None,
             cpu_publish: None,
+            cpu_bundle_adjustment: None,
             rt_priority_source: 0,
             rt_priority_tracking: 0,
             rt_priority_estimation: 0,
             rt_priority_publish: 0,
+            rt_priority_bundle_adjustment: 0,
             lock_memory: false,
         }
     }
@@ -288,6 +296,7 @@ impl ThreadsConfig {
             ("cpu_source", self.cpu_source),
             ("cpu_estimation", self.cpu_estimation),
             ("cpu_publish", self.cpu_publish),
+            ("cpu_bundle_adjustment", self.cpu_bundle_adjustment),
         ] {
             if v.is_some_and(|c| c > MAX_CPU) {
                 return err(k, "expected a CPU number in 0..=1023");
@@ -298,6 +307,10 @@ impl ThreadsConfig {
             ("rt_priority_tracking", self.rt_priority_tracking),
             ("rt_priority_estimation", self.rt_priority_estimation),
             ("rt_priority_publish", self.rt_priority_publish),
+            (
+                "rt_priority_bundle_adjustment",
+                self.rt_priority_bundle_adjustment,
+            ),
         ] {
             if v > 99 {
                 return err(
@@ -333,6 +346,7 @@ impl PipelineOptions {
 
     /// Checks every table; `Err((key, expected))`.
     pub fn validate(&self) -> Result<(), (String, String)> {
+        self.estimator.ba.validate()?;
         self.tracker.validate()?;
         self.odometry.validate()?;
         self.threads.validate()

@@ -56,6 +56,7 @@ use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use nalgebra::Isometry3;
 use serde_json::{json, Value};
 
+use super::bundle::{BaJob, BaStats, BaWorker};
 use super::eval::{ate, path_length, rpe_rot_deg_per_m};
 use super::frontend::{CameraFeatures, CameraFrontend};
 use super::odometry::{Odometry, OdometryStats};
@@ -84,6 +85,8 @@ pub enum Stage {
     Tracking(usize),
     Estimation,
     Publish,
+    /// The bundle-adjustment solver (`[estimator.ba]`).
+    BundleAdjustment,
 }
 
 /// A pose of a trajectory.
@@ -142,6 +145,8 @@ pub struct ReplayReport {
     pub latency_ms: LatencyMs,
     pub counters: StageCounters,
     pub odometry: OdometryStats,
+    /// Bundle-adjustment counters (None: disabled).
+    pub ba: Option<BaStats>,
     /// Published poses (if recorded).
     pub estimated: Vec<TimedPose>,
     /// Ground truth of every frame set read, relative to the first one.
@@ -558,9 +563,35 @@ impl Pipeline {
         let mut source_error: Option<SourceError> = None;
         let mut ground_truth: Vec<TimedPose> = Vec::new();
 
+        // Bundle adjustment on its own thread: one job in flight, one result
+        // waiting (`bundle` module doc); never blocks the estimation stage.
+        let (ba_job_tx, ba_job_rx) = bounded::<BaJob>(1);
+        let (ba_res_tx, ba_res_rx) = bounded::<BaJob>(1);
+        let mut ba_worker = self
+            .b
+            .opts
+            .estimator
+            .ba
+            .enabled
+            .then(|| BaWorker::new(&self.b.opts.estimator.ba, &self.b.rig));
+        if let Some(w) = self.odometry.bundle_adjustment() {
+            if ba_worker.is_some() {
+                w.connect(ba_job_tx, ba_res_rx);
+            }
+        }
         let odometry = &mut self.odometry;
         let frontends = &mut self.frontends;
         let outcome = std::thread::scope(|scope| {
+            if let Some(worker) = ba_worker.as_mut() {
+                scope.spawn(move || {
+                    if let Some(h) = hook {
+                        h(Stage::BundleAdjustment);
+                    }
+                    worker.run(&ba_job_rx, &ba_res_tx);
+                });
+            } else {
+                drop((ba_job_rx, ba_res_tx));
+            }
             // Tracking workers.
             let mut workers = Vec::with_capacity(n_cams);
             for (k, fe) in frontends.iter_mut().enumerate() {
@@ -619,6 +650,8 @@ impl Pipeline {
                     counters_e,
                     stop,
                 );
+                // Closes the BA thread's channels: it ends.
+                odometry.disconnect_ba();
             });
 
             // Sink.
@@ -757,6 +790,7 @@ impl Pipeline {
             latency_ms: percentiles(outcome.latencies_ms),
             counters: counters.snapshot(),
             odometry: self.odometry.stats(),
+            ba: self.odometry.ba_stats(),
             estimated: outcome.estimated,
             ground_truth,
             ..ReplayReport::default()

@@ -42,6 +42,7 @@ impl Role {
             Role::Stage(Stage::Tracking(k)) => format!("tracking-{k}"),
             Role::Stage(Stage::Estimation) => "estimation".into(),
             Role::Stage(Stage::Publish) => "publish".into(),
+            Role::Stage(Stage::BundleAdjustment) => "bundle-adjustment".into(),
         }
     }
 
@@ -52,6 +53,7 @@ impl Role {
             Role::Stage(Stage::Tracking(k)) => format!("sv-track{k}"),
             Role::Stage(Stage::Estimation) => "sv-estim".into(),
             Role::Stage(Stage::Publish) => "sv-publish".into(),
+            Role::Stage(Stage::BundleAdjustment) => "sv-ba".into(),
         }
     }
 }
@@ -95,6 +97,7 @@ pub struct ThreadPlan {
     tracking_priority: u32,
     estimation: ThreadSettings,
     publish: ThreadSettings,
+    bundle_adjustment: ThreadSettings,
 }
 
 impl ThreadPlan {
@@ -114,6 +117,10 @@ impl ThreadPlan {
                 cpu: t.cpu_publish,
                 rt_priority: t.rt_priority_publish,
             },
+            bundle_adjustment: ThreadSettings {
+                cpu: t.cpu_bundle_adjustment,
+                rt_priority: t.rt_priority_bundle_adjustment,
+            },
         }
     }
 
@@ -128,6 +135,7 @@ impl ThreadPlan {
             },
             Role::Stage(Stage::Estimation) => self.estimation,
             Role::Stage(Stage::Publish) => self.publish,
+            Role::Stage(Stage::BundleAdjustment) => self.bundle_adjustment,
         }
     }
 

@@ -251,11 +251,12 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
     ));
     if let Some(b) = &r.ba {
         s.push_str(&format!(
-            "bundle adjustment: {} solves applied of {} handed over ({} keyframes coalesced), \
+            "bundle adjustment: {} solves applied of {} handed over ({} rejected, {} keyframes coalesced), \
              mean solve {:.1} ms; last: {} points, rms {:.2} -> {:.2} px, {} outliers; \
              {} frame sets refined\n",
             b.applied,
             b.submitted,
+            b.rejected,
             b.coalesced,
             b.total_solve_ms / (b.applied.max(1) as f64),
             b.last.points,

@@ -573,6 +573,36 @@ mod tests {
     }
 
     #[test]
+    fn bundle_adjustment_keys_are_checked_and_named() {
+        let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\nwindow = 6\nloss = \"cauchy\"\n");
+        let cfg = Config::from_toml_str(&text, p()).unwrap();
+        assert_eq!(cfg.estimator.ba.window, 6);
+        assert_eq!(
+            cfg.estimator.ba.loss,
+            crate::geometry::ba::RobustLoss::Cauchy
+        );
+        assert!(cfg.estimator.ba.enabled);
+        let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\nwindoww = 6\n");
+        let e = Config::from_toml_str(&text, p()).unwrap_err();
+        assert_eq!(e.key, "estimator.ba.windoww", "{e}");
+        assert!(e.message.contains("unknown field"), "{e}");
+        let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\nloss = \"l2\"\n");
+        let e = Config::from_toml_str(&text, p()).unwrap_err();
+        assert_eq!(e.key, "estimator.ba.loss", "{e}");
+        for (k, v) in [
+            ("window", "2"),
+            ("fixed_keyframes", "1"),
+            ("iterations", "0"),
+            ("loss_scale_px", "-1.0"),
+            ("outlier_px", "nan"),
+        ] {
+            let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\n{k} = {v}\n");
+            let e = Config::from_toml_str(&text, p()).unwrap_err();
+            assert_eq!(e.key, format!("estimator.ba.{k}"), "{e}");
+        }
+    }
+
+    #[test]
     fn missing_file_is_named() {
         let e = Config::load(Path::new("/nonexistent/spherevo.toml")).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/spherevo.toml"), "{e}");

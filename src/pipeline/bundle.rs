@@ -90,7 +90,9 @@ impl Default for BaConfig {
             loss_scale_px: 1.0,
             outlier_px: 3.0,
             refine_frames: true,
-            update_structure: true,
+            // Off: on the 3000-frame flight it made the windows drift apart
+            // (ATE 0.54 % with it, 0.21 % without; README, measured).
+            update_structure: false,
         }
     }
 }
@@ -137,6 +139,14 @@ impl BaConfig {
 pub fn point_key(camera: usize, id: u64) -> u64 {
     ((camera as u64) << 56) | (id & ((1u64 << 56) - 1))
 }
+
+/// Largest fraction of a window's observations a solve may reject.
+pub const MAX_OUTLIER_FRACTION: f64 = 0.2;
+/// Largest move of the newest keyframe by a solve, fraction of the
+/// window's path length.
+pub const MAX_CORRECTION_FRACTION: f64 = 0.02;
+/// Largest rotation of the newest keyframe by a solve, degrees.
+pub const MAX_CORRECTION_DEG: f64 = 3.0;
 
 /// One window solve in flight (see module doc); recycled.
 #[derive(Debug, Default)]
@@ -233,6 +243,8 @@ struct WindowPoint {
     x_world: Vector3<f64>,
     /// Newest keyframe observing it.
     last_kf: u64,
+    /// Keyframe whose structure gave `x_world`.
+    written_kf: u64,
     /// Job that last adjusted it (0: none).
     adjusted_by: u64,
 }
@@ -245,6 +257,8 @@ pub struct BaStats {
     pub applied: u64,
     /// Keyframes whose window was not handed over (a solve was in flight).
     pub coalesced: u64,
+    /// Solves not applied: diverged, poor fit or implausible correction.
+    pub rejected: u64,
     /// Last applied solve.
     pub last: BaReport,
     /// Translation of the last applied correction, metres.
@@ -379,6 +393,7 @@ impl BaWindow {
                     WindowPoint {
                         x_world,
                         last_kf: id,
+                        written_kf: id,
                         adjusted_by: prev,
                     },
                 );
@@ -469,12 +484,50 @@ impl BaWindow {
                 }
             },
         };
-        if job.epoch == self.epoch && job.report.solved {
-            Some(job)
-        } else {
+        if job.epoch != self.epoch || !job.report.solved {
             self.spare = Some(job);
-            None
+            return None;
         }
+        if !self.plausible(&job) {
+            self.stats.rejected += 1;
+            self.spare = Some(job);
+            return None;
+        }
+        Some(job)
+    }
+
+    /// A solve is applied only if it is finite, fits (final RMS within
+    /// `outlier_px`, at most [`MAX_OUTLIER_FRACTION`] rejected) and moves
+    /// the newest keyframe by less than [`MAX_CORRECTION_FRACTION`] of the
+    /// window's length and [`MAX_CORRECTION_DEG`]: a diverged or degenerate
+    /// window is dropped, never published.
+    fn plausible(&self, job: &BaJob) -> bool {
+        let r = &job.report;
+        let n = job.kf_ids.len();
+        if n == 0 || !(r.final_rms_px <= self.cfg.outlier_px) {
+            return false;
+        }
+        if r.outliers as f64 > MAX_OUTLIER_FRACTION * (r.observations + r.outliers) as f64 {
+            return false;
+        }
+        let finite = |p: &Isometry3<f64>| {
+            p.translation.vector.iter().all(|v| v.is_finite())
+                && p.rotation.coords.iter().all(|v| v.is_finite())
+        };
+        if !job.problem.poses.iter().all(finite) {
+            return false;
+        }
+        let length: f64 = job
+            .submitted
+            .windows(2)
+            .map(|w| (w[1].translation.vector - w[0].translation.vector).norm())
+            .sum();
+        let c = job.problem.poses[n - 1] * job.submitted[n - 1].inverse();
+        let moved = (job.problem.poses[n - 1].translation.vector
+            - job.submitted[n - 1].translation.vector)
+            .norm();
+        moved <= MAX_CORRECTION_FRACTION * length
+            && c.rotation.angle().to_degrees() <= MAX_CORRECTION_DEG
     }
 
     /// Folds a result into the window (records, points) and returns the
@@ -494,6 +547,13 @@ impl BaWindow {
                     r.t_world_rig = c_world * r.t_world_rig;
                 } else if let Some(i) = job.kf_ids.iter().position(|&id| id == r.id) {
                     r.t_world_rig = job.problem.poses[i];
+                }
+            }
+            // Points written by keyframes integrated after the job was made
+            // move with them; the adjusted ones take the solve's value.
+            for p in self.points.values_mut() {
+                if p.written_kf > newest_id {
+                    p.x_world = (c_world * Point3::from(p.x_world)).coords;
                 }
             }
             for (l, key) in job.keys.iter().enumerate() {

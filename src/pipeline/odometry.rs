@@ -951,6 +951,53 @@ mod tests {
     }
 
     #[test]
+    fn bundle_adjustment_lowers_the_ate_and_keeps_the_reset_counter() {
+        let rig = Rig::builtin_uav();
+        // With the adjusted points in the structure (`update_structure`):
+        // on this point scene that is what lowers the error (0.0096 ->
+        // 0.0076 m); the default (refinement against the unadjusted
+        // structure) is checked not to diverge below.
+        let mut with = PipelineOptions::default();
+        with.estimator.ba.enabled = true;
+        with.estimator.ba.update_structure = true;
+        let mut without = with.clone();
+        without.estimator.ba.enabled = false;
+        let mut default = PipelineOptions::default();
+        default.estimator.ba.enabled = true;
+        let mut res = Vec::new();
+        for opts in [&without, &with, &default] {
+            let mut scene = PointFeatureScene::curved(&rig, 0.5, 11);
+            let mut odo = Odometry::new(opts, &rig);
+            let (est, gt, out) = run(&mut scene, &mut odo, 240);
+            let a = ate(&est, &gt).unwrap();
+            assert!(out.iter().all(|p| p.reset_counter == 0));
+            // No jump: consecutive poses stay within the flight's speed
+            // plus a correction (a few centimetres).
+            let steps: Vec<f64> = est
+                .windows(2)
+                .map(|w| (w[1].translation.vector - w[0].translation.vector).norm())
+                .collect();
+            let mut sorted = steps.clone();
+            sorted.sort_by(f64::total_cmp);
+            let median = sorted[sorted.len() / 2];
+            eprintln!("median step {median}, max {:?}", sorted.last());
+            for (i, d) in steps.iter().enumerate().skip(20) {
+                assert!(*d < 3.0 * median, "{i}: {d} vs median {median}");
+            }
+            res.push((a.rmse_m, odo.ba_stats(), odo.stats()));
+        }
+        eprintln!(
+            "curved, 0.5 px: without BA {:?}\nwith BA {:?}",
+            res[0], res[1]
+        );
+        let ba = res[1].1.unwrap();
+        assert!(ba.applied > 5, "{ba:?}");
+        assert!(res[1].2.refined > 100, "{:?}", res[1].2);
+        assert!(res[1].0 < 0.9 * res[0].0, "{} vs {}", res[1].0, res[0].0);
+        assert!(res[2].0 < 1.5 * res[0].0, "{} vs {}", res[2].0, res[0].0);
+    }
+
+    #[test]
     fn scale_does_not_drift_on_a_straight_flight() {
         let rig = Rig::builtin_uav();
         let opts = PipelineOptions::default();

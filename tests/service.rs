@@ -213,6 +213,7 @@ fn affinity_is_applied_in_every_pipeline_thread() {
     cfg.threads.cpus_tracking = vec![a, b];
     cfg.threads.cpu_estimation = Some(b);
     cfg.threads.cpu_publish = Some(a);
+    cfg.threads.cpu_bundle_adjustment = Some(a);
     let rig = Rig::from_cameras(&cfg.cameras);
 
     // 1. The plan as a plain on_thread_start hook, read back in the hook.
@@ -242,6 +243,7 @@ fn affinity_is_applied_in_every_pipeline_thread() {
     assert_eq!(
         seen,
         [
+            (Stage::BundleAdjustment, vec![a]),
             (Stage::Estimation, vec![b]),
             (Stage::Publish, vec![a]),
             (Stage::Tracking(0), vec![a]),

@@ -148,6 +148,9 @@ pub const MAX_CORRECTION_FRACTION: f64 = 0.02;
 /// Largest rotation of the newest keyframe by a solve, degrees.
 pub const MAX_CORRECTION_DEG: f64 = 3.0;
 
+/// Rejected solves in a row after which the window starts again.
+pub const MAX_REJECTED_IN_ROW: u32 = 2;
+
 /// One window solve in flight (see module doc); recycled.
 #[derive(Debug, Default)]
 pub struct BaJob {
@@ -259,6 +262,9 @@ pub struct BaStats {
     pub coalesced: u64,
     /// Solves not applied: diverged, poor fit or implausible correction.
     pub rejected: u64,
+    /// Windows emptied after [`MAX_REJECTED_IN_ROW`] rejections in a row
+    /// (or a reset).
+    pub restarts: u64,
     /// Last applied solve.
     pub last: BaReport,
     /// Translation of the last applied correction, metres.
@@ -285,6 +291,7 @@ pub struct BaWindow {
     ready: Option<BaJob>,
     index: HashMap<u64, u32>,
     stats: BaStats,
+    rejected_in_row: u32,
 }
 
 /// What [`BaWindow::apply`] tells the odometry.
@@ -316,6 +323,7 @@ impl BaWindow {
             ready: None,
             index: HashMap::new(),
             stats: BaStats::default(),
+            rejected_in_row: 0,
         }
     }
 
@@ -350,13 +358,20 @@ impl BaWindow {
     /// Forgets the window (a new trajectory starts); results in flight are
     /// ignored when they land.
     pub fn reset(&mut self) {
+        self.restart_window();
+        self.stats = BaStats::default();
+    }
+
+    /// Empties the window, keeping the counters.
+    fn restart_window(&mut self) {
         while let Some(r) = self.records.pop_front() {
             self.spare_records.push(r);
         }
         self.points.clear();
         self.ready = None;
         self.epoch += 1;
-        self.stats = BaStats::default();
+        self.rejected_in_row = 0;
+        self.stats.restarts += 1;
     }
 
     /// Adds a keyframe: `features` yields `(camera, track id, bearing_rig,
@@ -491,8 +506,15 @@ impl BaWindow {
         if !self.plausible(&job) {
             self.stats.rejected += 1;
             self.spare = Some(job);
+            // The window no longer agrees with the odometry: start it again
+            // from the current keyframes rather than rejecting forever.
+            self.rejected_in_row += 1;
+            if self.rejected_in_row >= MAX_REJECTED_IN_ROW {
+                self.restart_window();
+            }
             return None;
         }
+        self.rejected_in_row = 0;
         Some(job)
     }
 

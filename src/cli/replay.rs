@@ -251,12 +251,14 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
     ));
     if let Some(b) = &r.ba {
         s.push_str(&format!(
-            "bundle adjustment: {} solves applied of {} handed over ({} rejected, {} keyframes coalesced), \
+            "bundle adjustment: {} solves applied of {} handed over ({} rejected, {} window restarts, \
+             {} keyframes coalesced), \
              mean solve {:.1} ms; last: {} points, rms {:.2} -> {:.2} px, {} outliers; \
              {} frame sets refined\n",
             b.applied,
             b.submitted,
             b.rejected,
+            b.restarts,
             b.coalesced,
             b.total_solve_ms / (b.applied.max(1) as f64),
             b.last.points,

@@ -31,7 +31,26 @@
 //! keyframes added after the job was made, the odometry's current keyframe,
 //! the last pose. The published trajectory therefore moves by `C` once
 //! (never by more), and `reset_counter` is untouched. A result of an
-//! earlier trajectory (before a reset) is ignored.
+//! earlier trajectory (before a reset) is ignored. Points written by
+//! keyframes integrated after the job move with `C`; points the solve
+//! adjusted take its value (and, with `update_structure`, replace the
+//! current keyframe's structure).
+//!
+//! # Safety
+//! A result is applied only if it is plausible (finite, final RMS within
+//! `outlier_px`, at most 20 % of the observations rejected, the newest
+//! keyframe moved by at most 2 % of the window's length and 3 degrees);
+//! after two rejections in a row the window is emptied and rebuilt from the
+//! next keyframes (`restarts`). Without a plausible result the odometry
+//! simply runs as it does without bundle adjustment.
+//!
+//! # Measured (replay, 2-core machine shared with other jobs)
+//! ATE after the 7-DoF alignment, with / without (`--no-ba`): built-in
+//! flight 0.182 % / 0.266 %, photo-textured flight (seed 7) 0.112 % /
+//! 0.144 %, 3000 frame sets 0.243 % / 0.254 %. Keyframe-window BA alone or
+//! with the per-frame refinement gives about the same on the short flights;
+//! `update_structure` helps on the synthetic point scene but made the
+//! 3000-frame flight's windows drift apart (0.54 %), hence off by default.
 
 // `!(a > b)` is deliberate throughout: it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

@@ -19,7 +19,8 @@
 //! `try_send`; while a job is in flight no other is offered (the next
 //! keyframe's window supersedes the skipped one: coalescing, counted in
 //! `coalesced`). Results come back on a bounded channel read by
-//! `try_recv` at the start of each frame set. Without a thread (unit tests,
+//! `try_recv` at the start of each frame set (offline replay waits there for
+//! the job in flight instead, so its trajectory is reproducible). Without a thread (unit tests,
 //! a bare [`Odometry`](super::Odometry)) the job is solved in place and its
 //! result read the same way at the next frame set (deterministic).
 //!
@@ -46,7 +47,8 @@
 //!
 //! # Measured (replay, 2-core machine shared with other jobs)
 //! ATE after the 7-DoF alignment, with / without (`--no-ba`): built-in
-//! flight 0.182 % / 0.266 %, photo-textured flight (seed 7) 0.112 % /
+//! flight 0.180 % / 0.266 % (offline replay is reproducible since the
+//! estimation stage waits for the job in flight), photo-textured flight (seed 7) 0.112 % /
 //! 0.144 %, 3000 frame sets 0.243 % / 0.254 %. Keyframe-window BA alone or
 //! with the per-frame refinement gives about the same on the short flights;
 //! `update_structure` helps on the synthetic point scene but made the
@@ -248,6 +250,8 @@ enum Link {
     Thread {
         jobs: Sender<BaJob>,
         results: Receiver<BaJob>,
+        /// Offline: `poll` waits for the job in flight (deterministic).
+        wait: bool,
     },
 }
 
@@ -359,9 +363,17 @@ impl BaWindow {
     }
 
     /// Solve on another thread from now on (its [`BaWorker::run`] holds the
-    /// other ends of the channels).
-    pub fn connect(&mut self, jobs: Sender<BaJob>, results: Receiver<BaJob>) {
-        self.link = Link::Thread { jobs, results };
+    /// other ends of the channels). `wait` (offline replay): [`poll`](Self::poll)
+    /// waits for the job in flight, so every result lands at the frame set
+    /// after its keyframe, as when solved in place, and a replay gives the
+    /// same trajectory every time; the BA thread still overlaps with the
+    /// tracking workers. Realtime runs pass `false`: never block.
+    pub fn connect(&mut self, jobs: Sender<BaJob>, results: Receiver<BaJob>, wait: bool) {
+        self.link = Link::Thread {
+            jobs,
+            results,
+            wait,
+        };
         self.in_flight = false;
         self.epoch += 1;
     }
@@ -502,21 +514,29 @@ impl BaWindow {
         }
     }
 
-    /// A landed result of the current trajectory, if any (never blocks).
+    /// A landed result of the current trajectory, if any (never blocks,
+    /// except offline: see [`connect`](Self::connect)).
     pub fn poll(&mut self) -> Option<BaJob> {
         let job = match &self.link {
             Link::Inline(_) => self.ready.take()?,
-            Link::Thread { results, .. } => match results.try_recv() {
-                Ok(j) => {
-                    self.in_flight = false;
-                    j
+            Link::Thread { results, wait, .. } => {
+                let got = if *wait && self.in_flight {
+                    results.recv().map_err(|_| TryRecvError::Disconnected)
+                } else {
+                    results.try_recv()
+                };
+                match got {
+                    Ok(j) => {
+                        self.in_flight = false;
+                        j
+                    }
+                    Err(TryRecvError::Empty) => return None,
+                    Err(TryRecvError::Disconnected) => {
+                        self.in_flight = false;
+                        return None;
+                    }
                 }
-                Err(TryRecvError::Empty) => return None,
-                Err(TryRecvError::Disconnected) => {
-                    self.in_flight = false;
-                    return None;
-                }
-            },
+            }
         };
         if job.epoch != self.epoch || !job.report.solved {
             self.spare = Some(job);

@@ -564,7 +564,8 @@ impl Pipeline {
         let mut ground_truth: Vec<TimedPose> = Vec::new();
 
         // Bundle adjustment on its own thread: one job in flight, one result
-        // waiting (`bundle` module doc); never blocks the estimation stage.
+        // waiting (`bundle` module doc); never blocks the estimation stage in
+        // realtime mode, waits for the job in flight offline (reproducible).
         let (ba_job_tx, ba_job_rx) = bounded::<BaJob>(1);
         let (ba_res_tx, ba_res_rx) = bounded::<BaJob>(1);
         let mut ba_worker = self
@@ -576,7 +577,7 @@ impl Pipeline {
             .then(|| BaWorker::new(&self.b.opts.estimator.ba, &self.b.rig));
         if let Some(w) = self.odometry.bundle_adjustment() {
             if ba_worker.is_some() {
-                w.connect(ba_job_tx, ba_res_rx);
+                w.connect(ba_job_tx, ba_res_rx, !realtime);
             }
         }
         let odometry = &mut self.odometry;

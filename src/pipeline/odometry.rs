@@ -96,6 +96,26 @@ struct KfFeature {
     var: f64,
 }
 
+/// The inliers `j` of the current correspondences whose keyframe feature
+/// carries a metric point (finite variance): `(j, camera, feature)`. Shared
+/// by the resection scale and the motion-only refinement. Takes the fields
+/// rather than `&Odometry` so the callers can fill their own buffers.
+fn inliers_with_points<'a>(
+    mask: &'a [bool],
+    cam_idx: &'a [u8],
+    kf_ref: &'a [u32],
+    kf: &'a Keyframe,
+) -> impl Iterator<Item = (usize, usize, &'a KfFeature)> + 'a {
+    mask.iter()
+        .enumerate()
+        .filter(|(_, &m)| m)
+        .filter_map(move |(j, _)| {
+            let k = usize::from(cam_idx[j]);
+            let f = &kf.cams[k][kf_ref[j] as usize];
+            f.var.is_finite().then_some((j, k, f))
+        })
+}
+
 #[derive(Debug, Clone)]
 struct Keyframe {
     timestamp_ns: u64,
@@ -628,15 +648,7 @@ impl Odometry {
     /// Robust resection scale `(s, var_s)` of `pose` from the keyframe's points.
     fn resect(&mut self, pose: &RelPose) -> Option<(f64, f64)> {
         self.obs.clear();
-        for j in 0..self.b_k.len() {
-            if !self.mask[j] {
-                continue;
-            }
-            let k = usize::from(self.cam_idx[j]);
-            let f = &self.kf.cams[k][self.kf_ref[j] as usize];
-            if !f.var.is_finite() {
-                continue;
-            }
+        for (j, k, f) in inliers_with_points(&self.mask, &self.cam_idx, &self.kf_ref, &self.kf) {
             if let Some(o) = scale_observation(
                 pose,
                 &self.centres[k],
@@ -801,15 +813,7 @@ impl Odometry {
         }
         let cams = ba.cameras();
         self.pose_obs.clear();
-        for j in 0..self.b_k.len() {
-            if !self.mask[j] {
-                continue;
-            }
-            let k = usize::from(self.cam_idx[j]);
-            let f = &self.kf.cams[k][self.kf_ref[j] as usize];
-            if !f.var.is_finite() {
-                continue;
-            }
+        for (j, k, f) in inliers_with_points(&self.mask, &self.cam_idx, &self.kf_ref, &self.kf) {
             let Some(px) = cams.get(k).and_then(|c| c.pixel_of_bearing(&self.b_c[j])) else {
                 continue;
             };

@@ -170,6 +170,31 @@ fn bench_frontend(c: &mut Criterion) {
             });
         }
     }
+    // A whole tracker frame (pyramid, KLT, anchored refinement or not), steady state: the
+    // frames alternate between two views 2 px apart, so every feature stays alive.
+    let scene = &scenes[0];
+    for anchored in [true, false] {
+        let mut opts = TrackerOptions::default();
+        opts.anchor.enabled = anchored;
+        let mut tracker = Tracker::new(W, H, opts).expect("tracker");
+        tracker.process(scene.prev.view()).expect("process");
+        let mut flip = false;
+        let label = format!(
+            "tracker_frame_300_{}",
+            if anchored {
+                "anchored"
+            } else {
+                "frame_to_frame"
+            }
+        );
+        group.bench_function(label.as_str(), |b| {
+            b.iter(|| {
+                flip = !flip;
+                let img = if flip { &scene.curr } else { &scene.prev };
+                black_box(tracker.process(img.view()).expect("process").len())
+            })
+        });
+    }
     group.finish();
 }
 

@@ -8,7 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, EstimatorConfig};
-use crate::track::{CornerOptions, KltOptions, TrackerOptions};
+use crate::track::{AnchorOptions, CornerOptions, KltOptions, TrackerOptions};
 
 /// `[tracker]`: the per-camera front end (Shi-Tomasi + pyramidal KLT).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -32,6 +32,11 @@ pub struct TrackerConfig {
     pub min_distance_px: f64,
     /// Shi-Tomasi relative quality level (OpenCV's 0.01).
     pub quality_level: f64,
+    /// Re-align every tracked position against the feature's first appearance (affine,
+    /// `track::anchor`): tracks that do not drift along their life.
+    pub anchored: bool,
+    /// Side of the anchored template, pixels (odd, 5..=31).
+    pub anchor_window: u32,
 }
 
 impl Default for TrackerConfig {
@@ -52,6 +57,8 @@ impl Default for TrackerConfig {
             // The f32 default as written (0.01, not 0.009999999776): the
             // shortest decimal that round-trips the f32, read as f64.
             quality_level: t.corners.quality_level.to_string().parse().unwrap_or(0.01),
+            anchored: t.anchor.enabled,
+            anchor_window: t.anchor.window as u32,
         }
     }
 }
@@ -78,6 +85,11 @@ impl TrackerConfig {
             },
             max_features: self.max_features as usize,
             min_features: self.min_features as usize,
+            anchor: AnchorOptions {
+                enabled: self.anchored,
+                window: self.anchor_window as usize,
+                ..d.anchor
+            },
         }
     }
 
@@ -95,6 +107,9 @@ impl TrackerConfig {
         }
         if self.pyramid_levels == 0 || self.pyramid_levels > 12 {
             return err("pyramid_levels", "expected 1..=12 levels");
+        }
+        if !(5..=31).contains(&self.anchor_window) || self.anchor_window.is_multiple_of(2) {
+            return err("anchor_window", "expected an odd window side in 5..=31");
         }
         if self.klt_max_iterations == 0 {
             return err("klt_max_iterations", "expected at least 1");

@@ -19,6 +19,7 @@
 //! Conventions: pixel `(x, y)` is column `x`, row `y`; the centre of a pixel is at its integer
 //! coordinates (as OpenCV), so a valid feature position lies in `[0, w-1] x [0, h-1]`.
 
+pub mod anchor;
 pub mod corners;
 pub mod image;
 pub mod klt;
@@ -26,6 +27,7 @@ pub mod pyramid;
 pub mod synth;
 pub mod tracker;
 
+pub use anchor::{AnchorMiss, AnchorOptions, Anchors};
 pub use corners::{Corner, CornerDetector, CornerOptions};
 pub use image::{GrayImage, ImageView};
 pub use klt::{Klt, KltOptions, KltResult};

@@ -7,6 +7,7 @@
 //! detect new Shi-Tomasi corners away from them, up to `max_features`. Everything is sized in
 //! [`Tracker::new`]: the steady state allocates nothing.
 
+use super::anchor::{AnchorOptions, Anchors};
 use super::corners::{CornerDetector, CornerOptions};
 use super::klt::{Klt, KltOptions, KltResult};
 use super::{ImageView, Pyramid, TrackError, TrackStatus};
@@ -22,6 +23,9 @@ pub struct TrackerOptions {
     pub max_features: usize,
     /// Detect new corners when fewer than this many features survive (200).
     pub min_features: usize,
+    /// Re-alignment of every tracked position against the feature's first appearance
+    /// ([`super::anchor`]): tracks that do not drift.
+    pub anchor: AnchorOptions,
 }
 
 impl Default for TrackerOptions {
@@ -31,6 +35,7 @@ impl Default for TrackerOptions {
             corners: CornerOptions::default(),
             max_features: 300,
             min_features: 200,
+            anchor: AnchorOptions::default(),
         }
     }
 }
@@ -74,6 +79,11 @@ pub struct Tracker {
     klt: Klt,
     detector: CornerDetector,
     features: Vec<Feature>,
+    /// `slots[i]`: the anchor slot of `features[i]`.
+    slots: Vec<u32>,
+    /// Anchor slots not in use.
+    free_slots: Vec<u32>,
+    anchors: Anchors,
     results: Vec<TrackResult>,
     prev_pts: Vec<[f32; 2]>,
     guesses: Vec<[f32; 2]>,
@@ -102,6 +112,9 @@ impl Tracker {
             klt: Klt::new(opts.klt)?,
             detector: CornerDetector::new(width, height, corner_opts)?,
             features: Vec::with_capacity(n),
+            slots: Vec::with_capacity(n),
+            free_slots: (0..n as u32).rev().collect(),
+            anchors: Anchors::new(opts.anchor, n).map_err(TrackError::InvalidOptions)?,
             results: Vec::with_capacity(n),
             prev_pts: Vec::with_capacity(n),
             guesses: Vec::with_capacity(n),
@@ -150,28 +163,50 @@ impl Tracker {
                 Some(&self.guesses),
                 &mut self.klt_out,
             )?;
-            for (f, r) in self.features.iter().zip(&self.klt_out) {
+            let level0 = self.pyramids[next].level(0);
+            for (i, (f, r)) in self.features.iter().zip(&self.klt_out).enumerate() {
+                let mut curr = r.pos;
+                if r.status == TrackStatus::Tracked && self.opts.anchor.enabled {
+                    if let Some(level) = level0 {
+                        let slot = self.slots[i] as usize;
+                        match self.anchors.refine(slot, level, curr) {
+                            Ok(p) => curr = p,
+                            // Appearance changed too much (or never anchored): the track
+                            // goes on from the frame-to-frame position, anchored anew.
+                            Err(_) => {
+                                self.anchors.anchor(slot, level, curr);
+                            }
+                        }
+                    }
+                }
                 self.results.push(TrackResult {
                     id: f.id,
                     prev: f.pos,
-                    curr: r.pos,
+                    curr,
                     status: r.status,
                     residual: r.residual,
                     age: f.age + 1,
                 });
             }
             self.features.clear();
-            for r in &self.results {
+            let mut kept = 0;
+            for (i, r) in self.results.iter().enumerate() {
                 if r.status == TrackStatus::Tracked {
                     self.features.push(Feature {
                         id: r.id,
                         pos: r.curr,
                         age: r.age,
                     });
+                    self.slots[kept] = self.slots[i];
+                    kept += 1;
+                } else {
+                    self.free_slots.push(self.slots[i]);
                 }
             }
+            self.slots.truncate(kept);
         } else {
             self.features.clear();
+            self.free_slots.append(&mut self.slots);
         }
         self.latest = next;
         self.has_frame = true;
@@ -188,12 +223,23 @@ impl Tracker {
         self.positions.clear();
         self.positions.extend(self.features.iter().map(|f| f.pos));
         let corners = self.detector.detect(image, &self.positions, want)?;
+        let level0 = self.pyramids[self.latest].level(0);
         for c in corners {
+            // One slot per feature: `want` never exceeds the free slots.
+            let Some(slot) = self.free_slots.pop() else {
+                break;
+            };
+            if self.opts.anchor.enabled {
+                if let Some(level) = level0 {
+                    self.anchors.anchor(slot as usize, level, c.pos);
+                }
+            }
             self.features.push(Feature {
                 id: self.next_id,
                 pos: c.pos,
                 age: 0,
             });
+            self.slots.push(slot);
             self.next_id += 1;
         }
         Ok(())
@@ -217,6 +263,7 @@ impl Tracker {
     /// Forgets all features and the previous frame (ids keep increasing).
     pub fn reset(&mut self) {
         self.features.clear();
+        self.free_slots.append(&mut self.slots);
         self.results.clear();
         self.has_frame = false;
     }

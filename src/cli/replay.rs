@@ -254,7 +254,7 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
             "bundle adjustment: {} solves applied of {} handed over ({} rejected, {} window restarts, \
              {} keyframes coalesced), \
              mean solve {:.1} ms; last: {} points, rms {:.2} -> {:.2} px, {} outliers; \
-             {} frame sets refined\n",
+             {} frame sets refined; trajectory units per metre of the camera offsets {:.4}\n",
             b.applied,
             b.submitted,
             b.rejected,
@@ -265,7 +265,8 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
             b.last.initial_rms_px,
             b.last.final_rms_px,
             b.last.outliers,
-            r.odometry.refined
+            r.odometry.refined,
+            b.offset_scale
         ));
     }
     match r.path_length_m {

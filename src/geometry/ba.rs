@@ -112,9 +112,19 @@ impl BaCamera {
 
     /// Pixel and `d pixel / d X_rig` of a rig-frame point.
     fn project_rig(&self, x_rig: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
-        let p_cam = self.r_cam_rig * x_rig + self.t_cam_rig;
+        self.project_scaled(x_rig, 1.0).map(|(px, a, _)| (px, a))
+    }
+
+    /// Pixel, `d pixel / d X_rig` and `d pixel / d s` of a rig-frame point
+    /// with the camera offset scaled by `s`: `p_cam = r_cam_rig X_rig + s t_cam_rig`.
+    fn project_scaled(
+        &self,
+        x_rig: &Vector3<f64>,
+        s: f64,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>, Vector2<f64>)> {
+        let p_cam = self.r_cam_rig * x_rig + self.t_cam_rig * s;
         let (px, j) = self.model.project_with_jacobian(&p_cam)?;
-        Some((px, j * self.r_cam_rig.matrix()))
+        Some((px, j * self.r_cam_rig.matrix(), j * self.t_cam_rig))
     }
 }
 
@@ -165,6 +175,10 @@ pub struct BaOptions {
     /// Hold only the distance of the last of the `fixed_poses` from the
     /// oldest one (the scale), not its rotation and direction.
     pub distance_gauge: bool,
+    /// Also estimate one factor `s` on all camera offsets (`t_cam_rig`):
+    /// the ratio between the window's length unit and the unit the offsets
+    /// are given in (module doc, "Offset scale").
+    pub estimate_offset_scale: bool,
 }
 
 impl Default for BaOptions {
@@ -176,6 +190,7 @@ impl Default for BaOptions {
             outlier_px: 3.0,
             fixed_poses: 2,
             distance_gauge: true,
+            estimate_offset_scale: false,
         }
     }
 }
@@ -229,6 +244,10 @@ pub struct BaReport {
     pub observations: usize,
     /// False when nothing could be optimised (too few poses or points).
     pub solved: bool,
+    /// The factor on the camera offsets that fits the window best (1 unless
+    /// `estimate_offset_scale`): the offsets in window units are
+    /// `offset_scale * t_cam_rig`.
+    pub offset_scale: f64,
 }
 
 /// The bundle adjuster's reusable state (see module doc).
@@ -257,6 +276,14 @@ pub struct BundleAdjuster {
     y: Vec<Matrix6x3<f64>>,
     s: DMatrix<f64>,
     rhs: DVector<f64>,
+    /// Offset scale (current, trial) and its normal-equation blocks:
+    /// `U_ss`, `g_s`, `U_ps` per pose, `W_sl` per point.
+    scale: f64,
+    scale_try: f64,
+    u_ss: f64,
+    g_s: f64,
+    u_ps: Vec<Vector6<f64>>,
+    w_sl: Vec<Vector3<f64>>,
 }
 
 /// Absolute damping floor (relative to the block's trace).
@@ -280,7 +307,11 @@ impl BundleAdjuster {
     pub fn solve(&mut self, cams: &[BaCamera], problem: &mut BaProblem) -> BaReport {
         let n_poses = problem.poses.len();
         let fixed = self.opts.fixed_poses.max(2);
-        let mut report = BaReport::default();
+        let mut report = BaReport {
+            offset_scale: 1.0,
+            ..BaReport::default()
+        };
+        self.scale = 1.0;
         let finite_pose = |p: &Isometry3<f64>| {
             p.translation.vector.iter().all(|v| v.is_finite())
                 && p.rotation.coords.iter().all(|v| v.is_finite())
@@ -383,6 +414,7 @@ impl BundleAdjuster {
                 *x = self.x[l];
             }
         }
+        report.offset_scale = self.scale;
         report.solved = true;
         report
     }
@@ -422,7 +454,7 @@ impl BundleAdjuster {
     fn error2(&self, cams: &[BaCamera], o: &BaObservation) -> Option<f64> {
         let p = o.pose as usize;
         let x_rig = self.r[p] * self.x[o.point as usize] + self.t[p];
-        let (px, _) = cams[o.camera as usize].project_rig(&x_rig)?;
+        let (px, _, _) = cams[o.camera as usize].project_scaled(&x_rig, self.scale)?;
         Some((px - o.pixel).norm_squared())
     }
 
@@ -437,9 +469,9 @@ impl BundleAdjuster {
             }
             let p = o.pose as usize;
             let x_rig = self.r_try[p] * self.x_try[o.point as usize] + self.t_try[p];
-            let p_cam =
-                cams[o.camera as usize].r_cam_rig * x_rig + cams[o.camera as usize].t_cam_rig;
-            match cams[o.camera as usize].model.project(&p_cam) {
+            let cam = &cams[o.camera as usize];
+            let p_cam = cam.r_cam_rig * x_rig + cam.t_cam_rig * self.scale_try;
+            match cam.model.project(&p_cam) {
                 Some(px) => c += self.opts.loss.eval((px - o.pixel).norm_squared(), delta).0,
                 None => c += self.opts.loss.eval(1e6, delta).0,
             }
@@ -465,6 +497,12 @@ impl BundleAdjuster {
             .resize(problem.observations.len(), Matrix6x3::zeros());
         self.used.clear();
         self.used.resize(problem.observations.len(), false);
+        self.u_ss = 0.0;
+        self.g_s = 0.0;
+        self.u_ps.clear();
+        self.u_ps.resize(n_poses, Vector6::zeros());
+        self.w_sl.clear();
+        self.w_sl.resize(n_pts, Vector3::zeros());
         let mut cost = 0.0;
         for (i, o) in problem.observations.iter().enumerate() {
             let l = o.point as usize;
@@ -473,7 +511,8 @@ impl BundleAdjuster {
             }
             let p = o.pose as usize;
             let x_rig = self.r[p] * self.x[l] + self.t[p];
-            let Some((px, a)) = cams[o.camera as usize].project_rig(&x_rig) else {
+            let Some((px, a, js)) = cams[o.camera as usize].project_scaled(&x_rig, self.scale)
+            else {
                 cost += self.opts.loss.eval(1e6, delta).0;
                 continue;
             };
@@ -491,6 +530,12 @@ impl BundleAdjuster {
             self.g_l[l] += jl.transpose() * e * wt;
             self.w[i] = jp.transpose() * jl * wt;
             self.used[i] = true;
+            if self.opts.estimate_offset_scale {
+                self.u_ss += js.dot(&js) * wt;
+                self.g_s += js.dot(&e) * wt;
+                self.u_ps[p] += jp.transpose() * js * wt;
+                self.w_sl[l] += jl.transpose() * js * wt;
+            }
         }
         cost
     }
@@ -499,7 +544,10 @@ impl BundleAdjuster {
     fn lm(&mut self, cams: &[BaCamera], problem: &BaProblem, fixed: usize, iterations: u32) -> u32 {
         let n_poses = self.r.len();
         let n_free = n_poses - fixed;
-        let dim = 6 * n_free;
+        // With the offset scale, its unknown is the last one, index `ks`.
+        let ks = 6 * n_free;
+        let est_s = self.opts.estimate_offset_scale;
+        let dim = ks + usize::from(est_s);
         let mut lambda = 1e-4;
         let mut accepted = 0u32;
         let mut cost = self.linearise(cams, problem);
@@ -541,6 +589,19 @@ impl BundleAdjuster {
                 self.s.fixed_view_mut::<6, 6>(b, b).copy_from(&u);
                 let g = -self.g_p[p];
                 self.rhs.fixed_rows_mut::<6>(b).copy_from(&g);
+                if est_s {
+                    self.s
+                        .fixed_view_mut::<6, 1>(b, ks)
+                        .copy_from(&self.u_ps[p]);
+                    self.s
+                        .fixed_view_mut::<1, 6>(ks, b)
+                        .copy_from(&self.u_ps[p].transpose());
+                }
+            }
+            if est_s {
+                let floor = DAMPING_FLOOR * self.u_ss.max(1.0);
+                self.s[(ks, ks)] = self.u_ss * (1.0 + lambda) + floor;
+                self.rhs[ks] = -self.g_s;
             }
             self.v_inv.clear();
             self.v_inv.resize(self.x.len(), Matrix3::zeros());
@@ -561,6 +622,12 @@ impl BundleAdjuster {
                 };
                 self.v_inv[l] = vi;
                 let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
+                // The scale's row: S_ss -= W_sl V^-1 W_sl^T, rhs_s += W_sl V^-1 g_l.
+                let y_s = (vi * self.w_sl[l]).transpose();
+                if est_s {
+                    self.s[(ks, ks)] -= (y_s * self.w_sl[l])[0];
+                    self.rhs[ks] += (y_s * self.g_l[l])[0];
+                }
                 for ii in a..b {
                     let i = self.order[ii] as usize;
                     let pi = problem.observations[i].pose as usize;
@@ -573,6 +640,13 @@ impl BundleAdjuster {
                     let r = y * self.g_l[l];
                     let mut rows = self.rhs.fixed_rows_mut::<6>(bi);
                     rows += r;
+                    if est_s {
+                        let c = y * self.w_sl[l];
+                        let mut col = self.s.fixed_view_mut::<6, 1>(bi, ks);
+                        col -= c;
+                        let mut row = self.s.fixed_view_mut::<1, 6>(ks, bi);
+                        row -= c.transpose();
+                    }
                     for jj in a..b {
                         let j = self.order[jj] as usize;
                         let pj = problem.observations[j].pose as usize;
@@ -602,6 +676,8 @@ impl BundleAdjuster {
             self.r_try.clone_from(&self.r);
             self.t_try.clone_from(&self.t);
             self.x_try.clone_from(&self.x);
+            let ds = if est_s { dp[ks] } else { 0.0 };
+            self.scale_try = self.scale + ds;
             for p in fixed..n_poses {
                 let d = dp.fixed_rows::<6>(6 * (p - fixed));
                 let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
@@ -617,12 +693,13 @@ impl BundleAdjuster {
                     self.t_try[p] = -(self.r_try[p] * c);
                 }
             }
-            let mut step_ok = true;
+            // A factor on lengths stays positive.
+            let mut step_ok = self.scale_try > 0.0;
             for l in 0..self.x.len() {
                 if self.n_obs[l] < 2 {
                     continue;
                 }
-                let mut rhs = -self.g_l[l];
+                let mut rhs = -self.g_l[l] - self.w_sl[l] * ds;
                 let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
                 for ii in a..b {
                     let i = self.order[ii] as usize;
@@ -649,6 +726,7 @@ impl BundleAdjuster {
                 std::mem::swap(&mut self.r, &mut self.r_try);
                 std::mem::swap(&mut self.t, &mut self.t_try);
                 std::mem::swap(&mut self.x, &mut self.x_try);
+                self.scale = self.scale_try;
                 accepted += 1;
                 let rel = (cost - new_cost) / cost.max(1e-300);
                 lambda = (lambda * 0.1).max(1e-9);
@@ -1037,6 +1115,71 @@ mod tests {
         });
         assert!(ba.solve(&cams, &mut prob).solved);
         assert_eq!(prob.poses[..2], [truth.poses[0], start]);
+    }
+
+    #[test]
+    fn offset_scale_is_recovered() {
+        // The window is in units of 1/3 m: its cameras sit 3x farther from
+        // the rig origin (in window units) than the metric offsets say.
+        let metric = cams();
+        let truth_scale = 3.0;
+        let scaled: Vec<BaCamera> = metric
+            .iter()
+            .map(|c| BaCamera {
+                t_cam_rig: c.t_cam_rig * truth_scale,
+                ..*c
+            })
+            .collect();
+        let truth = synthetic_window(&scaled, 8, 300, 0.0, 11);
+        let opts = BaOptions {
+            iterations: 40,
+            estimate_offset_scale: true,
+            ..BaOptions::default()
+        };
+        // Noise-free, started from the metric offsets and perturbed poses:
+        // exact scale, exact poses.
+        let mut prob = truth.clone();
+        perturb_window(&mut prob, 2, 0.02, 0.05, 12);
+        let rep = BundleAdjuster::new(opts).solve(&metric, &mut prob);
+        assert!(rep.solved, "{rep:?}");
+        assert!(
+            (rep.offset_scale - truth_scale).abs() < 1e-6,
+            "{}",
+            rep.offset_scale
+        );
+        assert!(rep.final_rms_px < 1e-6, "{rep:?}");
+        for (p, q) in prob.poses.iter().zip(&truth.poses) {
+            assert!((p.translation.vector - q.translation.vector).norm() < 1e-6);
+        }
+        // With 0.5 px noise: within 5 %, and the plain solve (offsets held at
+        // their metric value) fits worse.
+        let noisy = synthetic_window(&scaled, 8, 300, 0.5, 13);
+        let mut a = noisy.clone();
+        let rep = BundleAdjuster::new(opts).solve(&metric, &mut a);
+        assert!(
+            (rep.offset_scale / truth_scale - 1.0).abs() < 0.05,
+            "{}",
+            rep.offset_scale
+        );
+        let mut b = noisy.clone();
+        let plain = BundleAdjuster::new(BaOptions {
+            estimate_offset_scale: false,
+            ..opts
+        })
+        .solve(&metric, &mut b);
+        assert_eq!(plain.offset_scale, 1.0);
+        assert!(rep.final_rms_px < plain.final_rms_px, "{rep:?} {plain:?}");
+        // A central rig (no offsets) says nothing about the scale: it stays.
+        let central: Vec<BaCamera> = metric
+            .iter()
+            .map(|c| BaCamera {
+                t_cam_rig: Vector3::zeros(),
+                ..*c
+            })
+            .collect();
+        let mut c = synthetic_window(&central, 6, 200, 0.3, 14);
+        let rep = BundleAdjuster::new(opts).solve(&central, &mut c);
+        assert!(rep.solved && rep.offset_scale == 1.0, "{rep:?}");
     }
 
     #[test]

@@ -164,7 +164,10 @@ pub struct Odometry {
     initial_baseline_m: f64,
     min_inliers: usize,
     estimator: RigMotionEstimator,
+    /// Camera centres in the rig frame in trajectory units: the metric
+    /// centres times the bundle adjustment's offset scale (1 without it).
     centres: Vec<Vector3<f64>>,
+    metric_centres: Vec<Vector3<f64>>,
     n_cams: usize,
     sigma_rad: f64,
     threshold_rad: f64,
@@ -223,6 +226,7 @@ impl Odometry {
             min_inliers: opts.estimator.min_inliers as usize,
             estimator: RigMotionEstimator::new(&opts.estimator, rig),
             centres: rig.centres_rig(),
+            metric_centres: rig.centres_rig(),
             n_cams,
             sigma_rad: opts.odometry.bearing_sigma_px / focal,
             threshold_rad: opts.estimator.ransac_threshold_px / focal,
@@ -294,7 +298,9 @@ impl Odometry {
         self.stats = OdometryStats::default();
         if let Some(b) = self.ba.as_mut() {
             b.reset();
+            b.forget_offset_scale();
         }
+        self.centres.clone_from(&self.metric_centres);
     }
 
     /// Processes one frame set (`cams[k]` is camera `k`; missing or `!ok`
@@ -415,6 +421,12 @@ impl Odometry {
             self.stats.resets += 1;
             if let Some(b) = self.ba.as_mut() {
                 b.reset();
+                // Without a speed the new trajectory starts at the initial
+                // baseline: new length units.
+                if self.speed_m_s.is_none() {
+                    b.forget_offset_scale();
+                    self.centres.clone_from(&self.metric_centres);
+                }
             }
         }
         self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0)
@@ -856,7 +868,11 @@ impl Odometry {
             return;
         };
         let st = b.stats();
+        for (c, m) in self.centres.iter_mut().zip(&self.metric_centres) {
+            *c = m * st.offset_scale;
+        }
         tracing::debug!(
+            offset_scale = st.offset_scale,
             rms_before_px = st.last.initial_rms_px,
             rms_after_px = st.last.final_rms_px,
             iterations = st.last.iterations,

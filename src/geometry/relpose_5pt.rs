@@ -75,11 +75,17 @@
 //! in 99.9% of problems (99.92-99.95% over six seeds of 10,000; the rest
 //! are ill-conditioned configurations, errors up to ~1e-5 degree).
 //!
-//! Cost (`benches/relpose_5pt.rs` problems, x86-64 baseline SSE2): about
-//! 24.5k instructions per `essential_5pt` call (Valgrind instruction counts):
-//! constraint matrix ~5.4k, elimination ~3.5k, Sturm construction and root
-//! isolation ~3k, Newton polishing ~3k, null space ~2.4k, back-substitution
-//! ~3.4k (about 5 real roots per problem).
+//! Cost (`benches/relpose_5pt.rs` problems): the solver is latency-bound
+//! chains of multiply-adds (Newton, Horner, the Sturm recurrence, row
+//! updates), and Rust never fuses `a * b + c` by itself, so every kernel is
+//! generic over `FMA` (see `madd`) and the whole body is compiled twice:
+//! once for the baseline target and once inside an `avx2,fma`
+//! target-feature function, picked at run time (the CPUID check is cached
+//! by the standard library). About 18.2k instructions per `essential_5pt`
+//! call with FMA, 24.5k on baseline x86-64 SSE2 (Valgrind instruction
+//! counts; baseline split: constraint matrix ~5.4k, elimination ~3.5k,
+//! Sturm construction and root isolation ~3k, Newton polishing ~3k, null
+//! space ~2.4k, back-substitution ~3.4k, about 5 real roots per problem).
 // Index arithmetic mirrors the equations; `!(a > b)` deliberately rejects NaN.
 #![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
 
@@ -250,14 +256,61 @@ pub fn essential_5pt(
     b_2: &[Vector3<f64>; 5],
     out: &mut [Matrix3<f64>; MAX_SOLUTIONS],
 ) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if fma_available() {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above), the only
+        // requirement of the target-feature function.
+        return unsafe { essential_5pt_fma(b_1, b_2, out) };
+    }
+    solve::<false>(b_1, b_2, out)
+}
+
+/// Whether the CPU has AVX2 and FMA. The standard library caches the CPUID
+/// result, so after the first call this is a relaxed atomic load.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn fma_available() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// [`solve`] compiled for AVX2 with fused multiply-adds (module doc, "Cost").
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn essential_5pt_fma(
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+    out: &mut [Matrix3<f64>; MAX_SOLUTIONS],
+) -> usize {
+    solve::<true>(b_1, b_2, out)
+}
+
+/// `a * b + c`, fused (one rounding) when `FMA`. Only instantiated with
+/// `FMA = true` inside a function compiled with the `fma` target feature:
+/// elsewhere `mul_add` would be a library call.
+#[inline(always)]
+fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// The body of [`essential_5pt`], with fused multiply-adds when `FMA`.
+#[inline(always)]
+fn solve<const FMA: bool>(
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+    out: &mut [Matrix3<f64>; MAX_SOLUTIONS],
+) -> usize {
     if !b_1.iter().chain(b_2.iter()).all(bearing_is_valid) {
         return 0;
     }
-    let Some(basis) = null_space(b_1, b_2) else {
+    let Some(basis) = null_space::<FMA>(b_1, b_2) else {
         return 0;
     };
-    let mut m = constraint_matrix(&basis);
-    let Some(c) = eliminate(&mut m) else {
+    let mut m = constraint_matrix::<FMA>(&basis);
+    let Some(c) = eliminate::<FMA>(&mut m) else {
         return 0;
     };
     let mut rows = [
@@ -265,14 +318,14 @@ pub fn essential_5pt(
         b_row(&c[2], &c[3]),
         b_row(&c[4], &c[5]),
     ];
-    orthogonalize_rows(&mut rows);
-    let poly = det_b(&rows);
+    orthogonalize_rows::<FMA>(&mut rows);
+    let poly = det_b::<FMA>(&rows);
     let mut roots = [0.0; 10];
-    let n_roots = real_roots(&poly, &mut roots);
+    let n_roots = real_roots::<FMA>(&poly, &mut roots);
 
     let mut n = 0;
     for &z in &roots[..n_roots] {
-        if let Some(e) = essential_from_root(&basis, &rows, z) {
+        if let Some(e) = essential_from_root::<FMA>(&basis, &rows, z) {
             out[n] = e;
             n += 1;
         }
@@ -282,9 +335,19 @@ pub fn essential_5pt(
 
 /// The essential matrix (`||E||_F = sqrt(2)`) of a root `z` of `det B`
 /// (module doc, step 5).
-fn essential_from_root(basis: &[[f64; 9]; 4], rows: &[BRow; 3], z: f64) -> Option<Matrix3<f64>> {
-    let eval =
-        |(p_x, p_y, p_1): &BRow| Vector3::new(horner(p_x, z), horner(p_y, z), horner(p_1, z));
+#[inline(always)]
+fn essential_from_root<const FMA: bool>(
+    basis: &[[f64; 9]; 4],
+    rows: &[BRow; 3],
+    z: f64,
+) -> Option<Matrix3<f64>> {
+    let eval = |(p_x, p_y, p_1): &BRow| {
+        Vector3::new(
+            horner::<FMA>(p_x, z),
+            horner::<FMA>(p_y, z),
+            horner::<FMA>(p_1, z),
+        )
+    };
     let b = [eval(&rows[0]), eval(&rows[1]), eval(&rows[2])];
     let cands = [b[0].cross(&b[1]), b[0].cross(&b[2]), b[1].cross(&b[2])];
     let mut v = cands[0];
@@ -301,19 +364,21 @@ fn essential_from_root(basis: &[[f64; 9]; 4], rows: &[BRow; 3], z: f64) -> Optio
         return None;
     }
     let mut a = a / norm;
-    let mut e = combine(basis, &a);
+    let mut e = combine::<FMA>(basis, &a);
     if essential_residual(&e).norm_squared() > REFINE_TOL * REFINE_TOL {
         a = refine_coefficients(basis, &a);
-        e = combine(basis, &a);
+        e = combine::<false>(basis, &a);
     }
     Some(e * std::f64::consts::SQRT_2)
 }
 
 /// `E = sum_n a_n B_n` for the null-space basis `B_n` (row-major).
-fn combine(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Matrix3<f64> {
+#[inline(always)]
+fn combine<const FMA: bool>(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Matrix3<f64> {
     Matrix3::from_fn(|i, j| {
         let k = 3 * i + j;
-        a[0] * basis[0][k] + a[1] * basis[1][k] + a[2] * basis[2][k] + a[3] * basis[3][k]
+        let s = madd::<FMA>(a[1], basis[1][k], a[0] * basis[0][k]);
+        madd::<FMA>(a[3], basis[3][k], madd::<FMA>(a[2], basis[2][k], s))
     })
 }
 
@@ -372,10 +437,10 @@ fn refine_coefficients(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Vector4<f64> 
         u
     };
     let mut best = *a;
-    let mut best_res = essential_residual(&combine(basis, a)).norm();
+    let mut best_res = essential_residual(&combine::<false>(basis, a)).norm();
     let mut cur = *a;
     for _ in 0..REFINE_ITERS {
-        let e = combine(basis, &cur);
+        let e = combine::<false>(basis, &cur);
         let r = essential_residual(&e);
         let eet = e * e.transpose();
         let ete = e.transpose() * e;
@@ -399,7 +464,7 @@ fn refine_coefficients(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Vector4<f64> 
         };
         let step = chol.solve(&(-(j_t.transpose() * r)));
         let next = (cur + u * step).normalize();
-        let res = essential_residual(&combine(basis, &next)).norm();
+        let res = essential_residual(&combine::<false>(basis, &next)).norm();
         if !(res < best_res) {
             break;
         }
@@ -419,9 +484,19 @@ pub fn relpose_5pt(
 ) -> usize {
     let mut essentials = [Matrix3::zeros(); MAX_SOLUTIONS];
     let n_e = essential_5pt(b_1, b_2, &mut essentials);
+    poses_from_essentials(&essentials[..n_e], b_1, b_2, out)
+}
+
+/// The motions of [`relpose_5pt`] from its essential matrices.
+fn poses_from_essentials(
+    essentials: &[Matrix3<f64>],
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+    out: &mut [RelPose; MAX_SOLUTIONS],
+) -> usize {
     let mut cands = [RelPose::identity(); 4];
     let mut n = 0;
-    for e in &essentials[..n_e] {
+    for e in essentials {
         if motion_from_essential(e, &mut cands) != 4 {
             continue;
         }
@@ -475,7 +550,11 @@ fn select_in_front(
 
 /// Orthonormal basis `X, Y, Z, W` (row-major 3x3 each) of the null space of
 /// the 5x9 epipolar system, by Householder QR of its transpose.
-fn null_space(b_1: &[Vector3<f64>; 5], b_2: &[Vector3<f64>; 5]) -> Option<[[f64; 9]; 4]> {
+#[inline(always)]
+fn null_space<const FMA: bool>(
+    b_1: &[Vector3<f64>; 5],
+    b_2: &[Vector3<f64>; 5],
+) -> Option<[[f64; 9]; 4]> {
     // Columns of A^T, each scaled to unit norm.
     let mut a = [[0.0; 9]; 5];
     for k in 0..5 {
@@ -496,7 +575,7 @@ fn null_space(b_1: &[Vector3<f64>; 5], b_2: &[Vector3<f64>; 5]) -> Option<[[f64;
         for x in w[..k].iter_mut() {
             *x = 0.0;
         }
-        let norm = dot9(&w, &w).sqrt();
+        let norm = dot9::<FMA>(&w, &w).sqrt();
         if !(norm > RANK_TOL) {
             return None;
         }
@@ -505,9 +584,9 @@ fn null_space(b_1: &[Vector3<f64>; 5], b_2: &[Vector3<f64>; 5]) -> Option<[[f64;
         beta[k] = 1.0 / (norm * (norm + w[k].abs()));
         w[k] -= alpha;
         for j in k + 1..5 {
-            let d = beta[k] * dot9(&w, &a[j]);
+            let d = beta[k] * dot9::<FMA>(&w, &a[j]);
             for i in 0..9 {
-                a[j][i] -= d * w[i];
+                a[j][i] = madd::<FMA>(-d, w[i], a[j][i]);
             }
         }
         v[k] = w;
@@ -517,9 +596,9 @@ fn null_space(b_1: &[Vector3<f64>; 5], b_2: &[Vector3<f64>; 5]) -> Option<[[f64;
     for (q, col) in basis.iter_mut().zip(5..9) {
         q[col] = 1.0;
         for k in (0..5).rev() {
-            let d = beta[k] * dot9(&v[k], q);
+            let d = beta[k] * dot9::<FMA>(&v[k], q);
             for i in 0..9 {
-                q[i] -= d * v[k][i];
+                q[i] = madd::<FMA>(-d, v[k][i], q[i]);
             }
         }
     }
@@ -528,26 +607,27 @@ fn null_space(b_1: &[Vector3<f64>; 5], b_2: &[Vector3<f64>; 5]) -> Option<[[f64;
 
 /// Dot product of 9-vectors, summed as a tree (short dependency chain).
 #[inline(always)]
-fn dot9(a: &[f64; 9], b: &[f64; 9]) -> f64 {
-    let p: [f64; 9] = std::array::from_fn(|i| a[i] * b[i]);
-    ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7])) + p[8]
+fn dot9<const FMA: bool>(a: &[f64; 9], b: &[f64; 9]) -> f64 {
+    let p = |i: usize| madd::<FMA>(a[i + 1], b[i + 1], a[i] * b[i]);
+    madd::<FMA>(a[8], b[8], (p(0) + p(2)) + (p(4) + p(6)))
 }
 
 /// Product of linear polynomials (terms from `LIN_LIN`, written out so the
 /// compiler keeps everything in registers; checked against the table in the
 /// tests).
 #[inline(always)]
-fn mul_lin_lin(a: &Lin, b: &Lin) -> Quad {
+fn mul_lin_lin<const FMA: bool>(a: &Lin, b: &Lin) -> Quad {
+    let m = |i: usize, j: usize| madd::<FMA>(a[i], b[j], a[j] * b[i]);
     [
         a[0] * b[0],
         a[1] * b[1],
         a[2] * b[2],
-        a[0] * b[1] + a[1] * b[0],
-        a[0] * b[2] + a[2] * b[0],
-        a[1] * b[2] + a[2] * b[1],
-        a[0] * b[3] + a[3] * b[0],
-        a[1] * b[3] + a[3] * b[1],
-        a[2] * b[3] + a[3] * b[2],
+        m(0, 1),
+        m(0, 2),
+        m(1, 2),
+        m(0, 3),
+        m(1, 3),
+        m(2, 3),
         a[3] * b[3],
     ]
 }
@@ -555,48 +635,51 @@ fn mul_lin_lin(a: &Lin, b: &Lin) -> Quad {
 /// Two polynomials side by side: `[coefficient][lane]`.
 type Pair<const N: usize> = [[f64; 2]; N];
 
+/// Two quadratic-times-linear products at once, added to `acc` when given
+/// (lanes; the compiler vectorises them). Terms from `QUAD_LIN`, written
+/// out; checked against the table in the tests. Result
+/// `[cubic monomial][lane]`.
 #[inline(always)]
-fn mul2(a: &[f64; 2], b: &[f64; 2]) -> [f64; 2] {
-    [a[0] * b[0], a[1] * b[1]]
-}
-
-#[inline(always)]
-fn fma2(acc: [f64; 2], a: &[f64; 2], b: &[f64; 2]) -> [f64; 2] {
-    [acc[0] + a[0] * b[0], acc[1] + a[1] * b[1]]
-}
-
-/// Two quadratic-times-linear products at once (lanes; the compiler
-/// vectorises them). Terms from `QUAD_LIN`, written out; checked against
-/// the table in the tests. Result `[cubic monomial][lane]`.
-#[inline(always)]
-fn mul_quad_lin2(a: &Pair<10>, b: &Pair<4>) -> Pair<20> {
+fn mul_quad_lin2<const FMA: bool>(acc: Option<&Pair<20>>, a: &Pair<10>, b: &Pair<4>) -> Pair<20> {
+    let fma2 = |acc: [f64; 2], x: &[f64; 2], y: &[f64; 2]| {
+        [
+            madd::<FMA>(x[0], y[0], acc[0]),
+            madd::<FMA>(x[1], y[1], acc[1]),
+        ]
+    };
+    // First term of monomial `c`: a product, or a multiply-add onto `acc`.
+    let first = |c: usize, x: &[f64; 2], y: &[f64; 2]| match acc {
+        Some(acc) => fma2(acc[c], x, y),
+        None => [x[0] * y[0], x[1] * y[1]],
+    };
     [
-        mul2(&a[0], &b[0]),
-        mul2(&a[1], &b[1]),
-        fma2(mul2(&a[0], &b[1]), &a[3], &b[0]),
-        fma2(mul2(&a[1], &b[0]), &a[3], &b[1]),
-        fma2(mul2(&a[0], &b[2]), &a[4], &b[0]),
-        fma2(mul2(&a[0], &b[3]), &a[6], &b[0]),
-        fma2(mul2(&a[1], &b[2]), &a[5], &b[1]),
-        fma2(mul2(&a[1], &b[3]), &a[7], &b[1]),
-        fma2(fma2(mul2(&a[3], &b[2]), &a[4], &b[1]), &a[5], &b[0]),
-        fma2(fma2(mul2(&a[3], &b[3]), &a[6], &b[1]), &a[7], &b[0]),
-        fma2(mul2(&a[2], &b[0]), &a[4], &b[2]),
-        fma2(fma2(mul2(&a[4], &b[3]), &a[6], &b[2]), &a[8], &b[0]),
-        fma2(mul2(&a[6], &b[3]), &a[9], &b[0]),
-        fma2(mul2(&a[2], &b[1]), &a[5], &b[2]),
-        fma2(fma2(mul2(&a[5], &b[3]), &a[7], &b[2]), &a[8], &b[1]),
-        fma2(mul2(&a[7], &b[3]), &a[9], &b[1]),
-        mul2(&a[2], &b[2]),
-        fma2(mul2(&a[2], &b[3]), &a[8], &b[2]),
-        fma2(mul2(&a[8], &b[3]), &a[9], &b[2]),
-        mul2(&a[9], &b[3]),
+        first(0, &a[0], &b[0]),
+        first(1, &a[1], &b[1]),
+        fma2(first(2, &a[0], &b[1]), &a[3], &b[0]),
+        fma2(first(3, &a[1], &b[0]), &a[3], &b[1]),
+        fma2(first(4, &a[0], &b[2]), &a[4], &b[0]),
+        fma2(first(5, &a[0], &b[3]), &a[6], &b[0]),
+        fma2(first(6, &a[1], &b[2]), &a[5], &b[1]),
+        fma2(first(7, &a[1], &b[3]), &a[7], &b[1]),
+        fma2(fma2(first(8, &a[3], &b[2]), &a[4], &b[1]), &a[5], &b[0]),
+        fma2(fma2(first(9, &a[3], &b[3]), &a[6], &b[1]), &a[7], &b[0]),
+        fma2(first(10, &a[2], &b[0]), &a[4], &b[2]),
+        fma2(fma2(first(11, &a[4], &b[3]), &a[6], &b[2]), &a[8], &b[0]),
+        fma2(first(12, &a[6], &b[3]), &a[9], &b[0]),
+        fma2(first(13, &a[2], &b[1]), &a[5], &b[2]),
+        fma2(fma2(first(14, &a[5], &b[3]), &a[7], &b[2]), &a[8], &b[1]),
+        fma2(first(15, &a[7], &b[3]), &a[9], &b[1]),
+        first(16, &a[2], &b[2]),
+        fma2(first(17, &a[2], &b[3]), &a[8], &b[2]),
+        fma2(first(18, &a[8], &b[3]), &a[9], &b[2]),
+        first(19, &a[9], &b[3]),
     ]
 }
 
 /// The ten cubic constraints (rows: the nine entries of
 /// `2 E E^T E - trace(E E^T) E`, then `det E`) over `CUBIC_EXP`.
-fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
+#[inline(always)]
+fn constraint_matrix<const FMA: bool>(basis: &[[f64; 9]; 4]) -> Constraints {
     let mut e = [[[0.0; 4]; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
@@ -609,9 +692,9 @@ fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
     let mut s = [[[0.0; 10]; 3]; 3];
     for i in 0..3 {
         for j in i..3 {
-            let mut acc = [0.0; 10];
-            for k in 0..3 {
-                let p = mul_lin_lin(&e[i][k], &e[j][k]);
+            let mut acc = mul_lin_lin::<FMA>(&e[i][0], &e[j][0]);
+            for k in 1..3 {
+                let p = mul_lin_lin::<FMA>(&e[i][k], &e[j][k]);
                 for (a, b) in acc.iter_mut().zip(&p) {
                     *a += b;
                 }
@@ -639,8 +722,8 @@ fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
     let mut minors = [[0.0; 10]; 3];
     for k in 0..3 {
         let (k1, k2) = ((k + 1) % 3, (k + 2) % 3);
-        let p = mul_lin_lin(&e[1][k1], &e[2][k2]);
-        let n = mul_lin_lin(&e[1][k2], &e[2][k1]);
+        let p = mul_lin_lin::<FMA>(&e[1][k1], &e[2][k2]);
+        let n = mul_lin_lin::<FMA>(&e[1][k2], &e[2][k1]);
         for c in 0..10 {
             minors[k][c] = p[c] - n[c];
         }
@@ -649,21 +732,22 @@ fn constraint_matrix(basis: &[[f64; 9]; 4]) -> Constraints {
     // E_kj, row 9 (det) has cof_0k and E_0k. Rows are computed in pairs, each
     // pair a separate instance (all indices compile-time constants).
     let mut m = Constraints([[[0.0; 2]; 10]; 10]);
-    row_pair::<0>(&q, &minors, &e, &mut m);
-    row_pair::<1>(&q, &minors, &e, &mut m);
-    row_pair::<2>(&q, &minors, &e, &mut m);
-    row_pair::<3>(&q, &minors, &e, &mut m);
-    row_pair::<4>(&q, &minors, &e, &mut m);
+    row_pair::<0, FMA>(&q, &minors, &e, &mut m);
+    row_pair::<1, FMA>(&q, &minors, &e, &mut m);
+    row_pair::<2, FMA>(&q, &minors, &e, &mut m);
+    row_pair::<3, FMA>(&q, &minors, &e, &mut m);
+    row_pair::<4, FMA>(&q, &minors, &e, &mut m);
     m
 }
 
 /// Term `k` of rows `2P`, `2P + 1`: `(quad_k * lin_k)` of both rows.
 #[inline(always)]
-fn quad_lin_term<const P: usize>(
+fn quad_lin_term<const P: usize, const FMA: bool>(
     q: &[[Quad; 3]; 3],
     minors: &[Quad; 3],
     e: &[[Lin; 3]; 3],
     k: usize,
+    acc: Option<&Pair<20>>,
 ) -> Pair<20> {
     let (r0, r1) = (2 * P, 2 * P + 1);
     let quad = |r: usize| if r < 9 { &q[r / 3][k] } else { &minors[k] };
@@ -672,26 +756,23 @@ fn quad_lin_term<const P: usize>(
     let (la, lb) = (lin(r0), lin(r1));
     let a: Aligned<Pair<10>> = Aligned(std::array::from_fn(|n| [qa[n], qb[n]]));
     let b: Aligned<Pair<4>> = Aligned(std::array::from_fn(|n| [la[n], lb[n]]));
-    mul_quad_lin2(&a.0, &b.0)
+    mul_quad_lin2::<FMA>(acc, &a.0, &b.0)
 }
 
 /// Rows `2P` and `2P + 1` of the constraint matrix.
 #[inline(always)]
-fn row_pair<const P: usize>(
+fn row_pair<const P: usize, const FMA: bool>(
     q: &[[Quad; 3]; 3],
     minors: &[Quad; 3],
     e: &[[Lin; 3]; 3],
     m: &mut Constraints,
 ) {
     let (r0, r1) = (2 * P, 2 * P + 1);
-    let term = |k: usize| quad_lin_term::<P>(q, minors, e, k);
-    let mut acc = term(0);
-    for k in 1..3 {
-        let prod = term(k);
-        for c in 0..20 {
-            acc[c] = [acc[c][0] + prod[c][0], acc[c][1] + prod[c][1]];
-        }
-    }
+    let term = |k: usize, acc: Option<&Pair<20>>| quad_lin_term::<P, FMA>(q, minors, e, k, acc);
+    // Terms 1 and 2 multiply-added onto term 0.
+    let mut acc = term(0, None);
+    acc = term(1, Some(&acc));
+    acc = term(2, Some(&acc));
     for c in 0..20 {
         m[r0][c / 2][c % 2] = acc[c][0];
         m[r1][c / 2][c % 2] = acc[c][1];
@@ -711,20 +792,21 @@ fn row_pair<const P: usize>(
 /// back-substitution: the same flops here, and measurably more accurate on
 /// the ill-conditioned tail.) `None` when the block is (numerically)
 /// singular.
-fn eliminate(m: &mut Constraints) -> Option<[[f64; 10]; 6]> {
+#[inline(always)]
+fn eliminate<const FMA: bool>(m: &mut Constraints) -> Option<[[f64; 10]; 6]> {
     let mut order = [0; 10];
     let mut used = [false; 10];
     let mut frozen = [false; 10];
-    let ok = gj_step::<0>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<1>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<2>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<3>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<4>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<5>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<6>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<7>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<8>(m, &mut used, &mut frozen, &mut order)
-        && gj_step::<9>(m, &mut used, &mut frozen, &mut order);
+    let ok = gj_step::<0, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<1, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<2, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<3, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<4, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<5, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<6, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<7, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<8, FMA>(m, &mut used, &mut frozen, &mut order)
+        && gj_step::<9, FMA>(m, &mut used, &mut frozen, &mut order);
     if !ok {
         return None;
     }
@@ -742,7 +824,7 @@ fn eliminate(m: &mut Constraints) -> Option<[[f64; 10]; 6]> {
 /// from the other rows that are not frozen. `false` when no pivot exceeds
 /// [`PIVOT_TOL`].
 #[inline(always)]
-fn gj_step<const K: usize>(
+fn gj_step<const K: usize, const FMA: bool>(
     m: &mut Constraints,
     used: &mut [bool; 10],
     frozen: &mut [bool; 10],
@@ -778,7 +860,10 @@ fn gj_step<const K: usize>(
         }
         let f = row[kp][kl];
         for i in start..10 {
-            row[i] = [row[i][0] - f * pivot[i][0], row[i][1] - f * pivot[i][1]];
+            row[i] = [
+                madd::<FMA>(-f, pivot[i][0], row[i][0]),
+                madd::<FMA>(-f, pivot[i][1], row[i][1]),
+            ];
         }
     }
     true
@@ -787,25 +872,26 @@ fn gj_step<const K: usize>(
 /// A row `(p_x, p_y, p_1)` of `B(z)`, coefficients ascending in `z`.
 type BRow = ([f64; 4], [f64; 4], [f64; 5]);
 
-fn row_dot(a: &BRow, b: &BRow) -> f64 {
-    let mut d = 0.0;
+#[inline(always)]
+fn row_dot<const FMA: bool>(a: &BRow, b: &BRow) -> f64 {
+    let mut d = [0.0; 3];
     for i in 0..4 {
-        d += a.0[i] * b.0[i] + a.1[i] * b.1[i];
+        d[0] = madd::<FMA>(a.0[i], b.0[i], d[0]);
+        d[1] = madd::<FMA>(a.1[i], b.1[i], d[1]);
+        d[2] = madd::<FMA>(a.2[i], b.2[i], d[2]);
     }
-    for i in 0..5 {
-        d += a.2[i] * b.2[i];
-    }
-    d
+    madd::<FMA>(a.2[4], b.2[4], d[2]) + (d[0] + d[1])
 }
 
 /// `a -= s b`.
-fn row_sub_scaled(a: &mut BRow, s: f64, b: &BRow) {
+#[inline(always)]
+fn row_sub_scaled<const FMA: bool>(a: &mut BRow, s: f64, b: &BRow) {
     for i in 0..4 {
-        a.0[i] -= s * b.0[i];
-        a.1[i] -= s * b.1[i];
+        a.0[i] = madd::<FMA>(-s, b.0[i], a.0[i]);
+        a.1[i] = madd::<FMA>(-s, b.1[i], a.1[i]);
     }
     for i in 0..5 {
-        a.2[i] -= s * b.2[i];
+        a.2[i] = madd::<FMA>(-s, b.2[i], a.2[i]);
     }
 }
 
@@ -814,11 +900,12 @@ fn row_sub_scaled(a: &mut BRow, s: f64, b: &BRow) {
 /// are typically nearly dependent (norms ~1e3 shrinking to ~1e-1), and the
 /// determinant expansion of the orthogonalised rows avoids the cancellation
 /// that otherwise costs up to 1e-6 in the roots.
-fn orthogonalize_rows(rows: &mut [BRow; 3]) {
+#[inline(always)]
+fn orthogonalize_rows<const FMA: bool>(rows: &mut [BRow; 3]) {
     let mut n2 = [
-        row_dot(&rows[0], &rows[0]),
-        row_dot(&rows[1], &rows[1]),
-        row_dot(&rows[2], &rows[2]),
+        row_dot::<FMA>(&rows[0], &rows[0]),
+        row_dot::<FMA>(&rows[1], &rows[1]),
+        row_dot::<FMA>(&rows[2], &rows[2]),
     ];
     // Largest row first.
     let first = if n2[0] >= n2[1] && n2[0] >= n2[2] {
@@ -837,11 +924,11 @@ fn orthogonalize_rows(rows: &mut [BRow; 3]) {
         let _ = pass;
         for i in 1..3 {
             for j in 0..i {
-                let nj = row_dot(&rows[j], &rows[j]);
+                let nj = row_dot::<FMA>(&rows[j], &rows[j]);
                 if nj > 0.0 {
                     let (head, tail) = rows.split_at_mut(i);
-                    let s = row_dot(&tail[0], &head[j]) / nj;
-                    row_sub_scaled(&mut tail[0], s, &head[j]);
+                    let s = row_dot::<FMA>(&tail[0], &head[j]) / nj;
+                    row_sub_scaled::<FMA>(&mut tail[0], s, &head[j]);
                 }
             }
         }
@@ -861,52 +948,45 @@ fn b_row(e: &[f64; 10], f: &[f64; 10]) -> BRow {
     )
 }
 
-/// Product of polynomials (ascending coefficients); `C = A + B - 1`.
+/// `acc + s a b` for polynomials (ascending coefficients), `s = +-1`;
+/// `C >= A + B - 1`.
 #[inline(always)]
-fn poly_mul<const A: usize, const B: usize, const C: usize>(
+fn poly_mul_add<const A: usize, const B: usize, const C: usize, const FMA: bool>(
+    mut acc: [f64; C],
+    s: f64,
     a: &[f64; A],
     b: &[f64; B],
 ) -> [f64; C] {
-    debug_assert_eq!(A + B - 1, C);
-    let mut out = [0.0; C];
+    debug_assert!(A + B - 1 <= C);
     for i in 0..A {
+        let sa = s * a[i];
         for j in 0..B {
-            out[i + j] += a[i] * b[j];
+            acc[i + j] = madd::<FMA>(sa, b[j], acc[i + j]);
         }
     }
-    out
-}
-
-fn poly_sub<const N: usize>(a: &[f64; N], b: &[f64; N]) -> [f64; N] {
-    let mut out = *a;
-    for i in 0..N {
-        out[i] -= b[i];
-    }
-    out
+    acc
 }
 
 /// `det B(z)` by cofactor expansion along the first row; degree 10.
-fn det_b(rows: &[BRow; 3]) -> [f64; 11] {
+#[inline(always)]
+fn det_b<const FMA: bool>(rows: &[BRow; 3]) -> [f64; 11] {
     let (k_x, k_y, k_1) = &rows[0];
     let (l_x, l_y, l_1) = &rows[1];
     let (m_x, m_y, m_1) = &rows[2];
-    let c_x: [f64; 8] = poly_sub(&poly_mul(l_y, m_1), &poly_mul(l_1, m_y));
-    let c_y: [f64; 8] = poly_sub(&poly_mul(l_1, m_x), &poly_mul(l_x, m_1));
-    let c_1: [f64; 7] = poly_sub(&poly_mul(l_x, m_y), &poly_mul(l_y, m_x));
-    let a: [f64; 11] = poly_mul(k_x, &c_x);
-    let b: [f64; 11] = poly_mul(k_y, &c_y);
-    let c: [f64; 11] = poly_mul(k_1, &c_1);
-    let mut out = [0.0; 11];
-    for i in 0..11 {
-        out[i] = a[i] + b[i] + c[i];
-    }
-    out
+    let pm = |acc, s, a, b| poly_mul_add::<4, 5, 8, FMA>(acc, s, a, b);
+    let c_x = pm(pm([0.0; 8], 1.0, l_y, m_1), -1.0, m_y, l_1);
+    let c_y = pm(pm([0.0; 8], 1.0, m_x, l_1), -1.0, l_x, m_1);
+    let c_1 = poly_mul_add::<4, 4, 7, FMA>([0.0; 7], 1.0, l_x, m_y);
+    let c_1 = poly_mul_add::<4, 4, 7, FMA>(c_1, -1.0, l_y, m_x);
+    let out = poly_mul_add::<4, 8, 11, FMA>([0.0; 11], 1.0, k_x, &c_x);
+    let out = poly_mul_add::<4, 8, 11, FMA>(out, 1.0, k_y, &c_y);
+    poly_mul_add::<5, 7, 11, FMA>(out, 1.0, k_1, &c_1)
 }
 
 /// Polynomial value, coefficients ascending.
 #[inline(always)]
-fn horner(c: &[f64], x: f64) -> f64 {
-    c.iter().rev().fold(0.0, |acc, &a| acc * x + a)
+fn horner<const FMA: bool>(c: &[f64], x: f64) -> f64 {
+    c.iter().rev().fold(0.0, |acc, &a| madd::<FMA>(acc, x, a))
 }
 
 /// Number of sign changes in a sequence of (at most 32) values, zeros
@@ -946,7 +1026,7 @@ trait SturmSequence {
     fn degree(&self) -> usize;
     /// Number of sign changes of the sequence at `x`; the number of distinct
     /// real roots in `(a, b]` is `sign_changes(a) - sign_changes(b)`.
-    fn sign_changes(&self, x: f64) -> i32;
+    fn sign_changes<const FMA: bool>(&self, x: f64) -> i32;
 }
 
 /// The generic case: `p` of degree 10 and every remainder of degree exactly
@@ -966,7 +1046,8 @@ struct Sturm10 {
 impl Sturm10 {
     /// `None` when a remainder loses more than one degree (then use
     /// [`SturmGeneric`]).
-    fn new(p: &[f64; 11]) -> Option<Self> {
+    #[inline(always)]
+    fn new<const FMA: bool>(p: &[f64; 11]) -> Option<Self> {
         let inv = 1.0 / p[10].abs();
         let p0: [f64; 11] = std::array::from_fn(|i| p[i] * inv);
         let p1: [f64; 11] = std::array::from_fn(|i| {
@@ -980,15 +1061,15 @@ impl Sturm10 {
         // kept; each division has compile-time lengths.
         let mut rec = [[0.0; 3]; 10];
         let (a, b) = (p0, p1);
-        let (a, b) = (b, sturm_division::<9>(&a, &b, &mut rec[1])?);
-        let (a, b) = (b, sturm_division::<8>(&a, &b, &mut rec[2])?);
-        let (a, b) = (b, sturm_division::<7>(&a, &b, &mut rec[3])?);
-        let (a, b) = (b, sturm_division::<6>(&a, &b, &mut rec[4])?);
-        let (a, b) = (b, sturm_division::<5>(&a, &b, &mut rec[5])?);
-        let (a, b) = (b, sturm_division::<4>(&a, &b, &mut rec[6])?);
-        let (a, b) = (b, sturm_division::<3>(&a, &b, &mut rec[7])?);
-        let (a, b) = (b, sturm_division::<2>(&a, &b, &mut rec[8])?);
-        let (p9, p10) = (b, sturm_division::<1>(&a, &b, &mut rec[9])?);
+        let (a, b) = (b, sturm_division::<9, FMA>(&a, &b, &mut rec[1])?);
+        let (a, b) = (b, sturm_division::<8, FMA>(&a, &b, &mut rec[2])?);
+        let (a, b) = (b, sturm_division::<7, FMA>(&a, &b, &mut rec[3])?);
+        let (a, b) = (b, sturm_division::<6, FMA>(&a, &b, &mut rec[4])?);
+        let (a, b) = (b, sturm_division::<5, FMA>(&a, &b, &mut rec[5])?);
+        let (a, b) = (b, sturm_division::<4, FMA>(&a, &b, &mut rec[6])?);
+        let (a, b) = (b, sturm_division::<3, FMA>(&a, &b, &mut rec[7])?);
+        let (a, b) = (b, sturm_division::<2, FMA>(&a, &b, &mut rec[8])?);
+        let (p9, p10) = (b, sturm_division::<1, FMA>(&a, &b, &mut rec[9])?);
         Some(Self {
             p0,
             rec,
@@ -1005,18 +1086,18 @@ impl Sturm10 {
 /// and stores `[q1, q0, |lead(r)|]`, so that
 /// `a = (q1 z + q0) b - |lead(r)| p_next`. `None` when `r` loses a degree.
 #[inline(always)]
-fn sturm_division<const D: usize>(
+fn sturm_division<const D: usize, const FMA: bool>(
     a: &[f64; 11],
     b: &[f64; 11],
     rec: &mut [f64; 3],
 ) -> Option<[f64; 11]> {
     let lb = b[D];
     let q1 = a[D + 1] * lb;
-    let q0 = (a[D] - q1 * b[D - 1]) * lb;
+    let q0 = madd::<FMA>(-q1, b[D - 1], a[D]) * lb;
     let mut r = [0.0; 11];
-    r[0] = a[0] - q0 * b[0];
+    r[0] = madd::<FMA>(-q0, b[0], a[0]);
     for i in 1..D {
-        r[i] = a[i] - q1 * b[i - 1] - q0 * b[i];
+        r[i] = madd::<FMA>(-q0, b[i], madd::<FMA>(-q1, b[i - 1], a[i]));
     }
     let lead = r[D - 1].abs();
     if !(lead > STURM_ZERO_TOL * r_max(&r[..D]) && lead.is_finite()) {
@@ -1039,15 +1120,16 @@ impl SturmSequence for Sturm10 {
         10
     }
 
-    fn sign_changes(&self, x: f64) -> i32 {
+    #[inline(always)]
+    fn sign_changes<const FMA: bool>(&self, x: f64) -> i32 {
         // The sequence from the bottom up by its three-term recurrence
         // (about 50 flops instead of 66 multiply-adds of direct evaluation).
         let mut v = [0.0; 11];
         v[10] = self.p10;
-        v[9] = self.p9[0] + self.p9[1] * x;
+        v[9] = madd::<FMA>(self.p9[1], x, self.p9[0]);
         for k in (1..10).rev() {
             let [q1, q0, l] = self.rec[k];
-            v[k - 1] = (q1 * x + q0) * v[k] - l * v[k + 1];
+            v[k - 1] = madd::<FMA>(madd::<FMA>(q1, x, q0), v[k], -(l * v[k + 1]));
         }
         count_sign_changes(&v)
     }
@@ -1120,10 +1202,10 @@ impl SturmSequence for SturmGeneric {
         self.deg[0]
     }
 
-    fn sign_changes(&self, x: f64) -> i32 {
+    fn sign_changes<const FMA: bool>(&self, x: f64) -> i32 {
         let mut values = [0.0; 11];
         for k in 0..self.len {
-            values[k] = horner(&self.poly[k][..=self.deg[k]], x);
+            values[k] = horner::<FMA>(&self.poly[k][..=self.deg[k]], x);
         }
         count_sign_changes(&values[..self.len])
     }
@@ -1140,7 +1222,8 @@ fn r_max(c: &[f64]) -> f64 {
 }
 
 /// Real roots of `p` (ascending, degree <= 10), unordered. Returns count.
-fn real_roots(p: &[f64; 11], roots: &mut [f64; 10]) -> usize {
+#[inline(always)]
+fn real_roots<const FMA: bool>(p: &[f64; 11], roots: &mut [f64; 10]) -> usize {
     let max_c = r_max(p);
     if !(max_c.is_finite() && max_c > 0.0) {
         return 0;
@@ -1153,16 +1236,24 @@ fn real_roots(p: &[f64; 11], roots: &mut [f64; 10]) -> usize {
         return 0;
     }
     if n == 10 {
-        if let Some(sturm) = Sturm10::new(p) {
-            return isolate_roots(&sturm, roots);
+        if let Some(sturm) = Sturm10::new::<FMA>(p) {
+            return isolate_roots::<FMA, _>(&sturm, roots);
         }
     }
-    isolate_roots(&SturmGeneric::new(p, n), roots)
+    real_roots_generic(p, n, roots)
+}
+
+/// [`real_roots`] with [`SturmGeneric`] (rare: degree drops), out of line
+/// and without fused multiply-adds.
+#[inline(never)]
+fn real_roots_generic(p: &[f64; 11], n: usize, roots: &mut [f64; 10]) -> usize {
+    isolate_roots::<false, _>(&SturmGeneric::new(p, n), roots)
 }
 
 /// Bisection on Sturm counts until each interval holds one root, then
 /// [`polish_root`].
-fn isolate_roots<S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
+#[inline(always)]
+fn isolate_roots<const FMA: bool, S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
     let q = sturm.p0();
     let n = sturm.degree();
     let split = SplitPoly::new(q);
@@ -1188,7 +1279,10 @@ fn isolate_roots<S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
     // collected as brackets and polished together afterwards.
     let mut stack = [(0.0, 0.0, 0, 0); 10];
     let mut top = 0;
-    let (v_lo, v_hi) = (sturm.sign_changes(-bound), sturm.sign_changes(bound));
+    let (v_lo, v_hi) = (
+        sturm.sign_changes::<FMA>(-bound),
+        sturm.sign_changes::<FMA>(bound),
+    );
     if v_lo - v_hi > 0 {
         stack[0] = (-bound, bound, v_lo, v_hi);
         top = 1;
@@ -1200,14 +1294,14 @@ fn isolate_roots<S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
         top -= 1;
         let (a, b, va, vb) = stack[top];
         if va - vb == 1 {
-            let (fa, fb) = (split.eval(a), split.eval(b));
+            let (fa, fb) = (split.eval::<FMA>(a), split.eval::<FMA>(b));
             if fb == 0.0 {
                 roots[n_direct] = b;
                 n_direct += 1;
                 continue;
             }
             if (fa < 0.0) != (fb < 0.0) && fa != 0.0 {
-                brackets[n_brackets] = Bracket::new(&split, a, b, fa, fb);
+                brackets[n_brackets] = Bracket::new::<FMA>(&split, a, b, fa, fb);
                 n_brackets += 1;
                 continue;
             }
@@ -1220,7 +1314,7 @@ fn isolate_roots<S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
             continue;
         }
         evals += 1;
-        let vm = sturm.sign_changes(mid);
+        let vm = sturm.sign_changes::<FMA>(mid);
         // Intervals are (lo, hi]; inconsistent (negative) counts are dropped.
         if vm - vb > 0 && top < 10 {
             stack[top] = (mid, b, vm, vb);
@@ -1237,7 +1331,7 @@ fn isolate_roots<S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
     for _ in 0..MAX_NEWTON_ITERS {
         let mut active = false;
         for br in brackets.iter_mut().filter(|br| !br.done) {
-            br.step(&split);
+            br.step::<FMA>(&split);
             active = true;
         }
         if !active {
@@ -1274,28 +1368,28 @@ impl SplitPoly {
     }
 
     #[inline(always)]
-    fn eval(&self, x: f64) -> f64 {
+    fn eval<const FMA: bool>(&self, x: f64) -> f64 {
         let y = x * x;
         let mut v = [0.0; 2];
         for c in self.q.iter().rev() {
-            v = [v[0] * y + c[0], v[1] * y + c[1]];
+            v = [madd::<FMA>(v[0], y, c[0]), madd::<FMA>(v[1], y, c[1])];
         }
-        v[0] + x * v[1]
+        madd::<FMA>(x, v[1], v[0])
     }
 
     /// `(q(x), q'(x))`.
     #[inline(always)]
-    fn eval_with_derivative(&self, x: f64) -> (f64, f64) {
+    fn eval_with_derivative<const FMA: bool>(&self, x: f64) -> (f64, f64) {
         let y = x * x;
         let mut v = [0.0; 2];
         let mut w = [0.0; 2];
         for c in self.q.iter().rev() {
-            v = [v[0] * y + c[0], v[1] * y + c[1]];
+            v = [madd::<FMA>(v[0], y, c[0]), madd::<FMA>(v[1], y, c[1])];
         }
         for c in self.dq.iter().rev() {
-            w = [w[0] * y + c[0], w[1] * y + c[1]];
+            w = [madd::<FMA>(w[0], y, c[0]), madd::<FMA>(w[1], y, c[1])];
         }
-        (v[0] + x * v[1], w[0] + x * w[1])
+        (madd::<FMA>(x, v[1], v[0]), madd::<FMA>(x, w[1], w[0]))
     }
 }
 
@@ -1315,12 +1409,13 @@ struct Bracket {
 }
 
 impl Bracket {
-    fn new(q: &SplitPoly, a: f64, b: f64, fa: f64, fb: f64) -> Self {
+    #[inline(always)]
+    fn new<const FMA: bool>(q: &SplitPoly, a: f64, b: f64, fa: f64, fb: f64) -> Self {
         let (lo, hi) = if fa < 0.0 { (a, b) } else { (b, a) };
         // Start at the regula falsi point, kept away from the ends.
         let w = (fa / (fa - fb)).clamp(0.05, 0.95);
         let x = a + w * (b - a);
-        let (f, df) = q.eval_with_derivative(x);
+        let (f, df) = q.eval_with_derivative::<FMA>(x);
         Self {
             lo,
             hi,
@@ -1335,7 +1430,7 @@ impl Bracket {
 
     /// One iteration; sets `done` on convergence.
     #[inline(always)]
-    fn step(&mut self, q: &SplitPoly) {
+    fn step<const FMA: bool>(&mut self, q: &SplitPoly) {
         let (x, f, df) = (self.x, self.f, self.df);
         if f == 0.0 {
             self.done = true;
@@ -1367,7 +1462,7 @@ impl Bracket {
                 return;
             }
         }
-        (self.f, self.df) = q.eval_with_derivative(self.x);
+        (self.f, self.df) = q.eval_with_derivative::<FMA>(self.x);
     }
 }
 
@@ -1379,6 +1474,27 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
+
+    type Solver =
+        fn(&[Vector3<f64>; 5], &[Vector3<f64>; 5], &mut [Matrix3<f64>; MAX_SOLUTIONS]) -> usize;
+
+    /// Both code paths: the dispatched one (fused multiply-adds on CPUs with
+    /// AVX2 and FMA) and the portable one, which must stay tested on such
+    /// CPUs too.
+    const SOLVERS: [(&str, Solver); 2] =
+        [("dispatched", essential_5pt), ("portable", solve::<false>)];
+
+    /// [`relpose_5pt`] with the given essential-matrix solver.
+    fn relpose_with(
+        solver: Solver,
+        b_1: &[Vector3<f64>; 5],
+        b_2: &[Vector3<f64>; 5],
+        out: &mut [RelPose; MAX_SOLUTIONS],
+    ) -> usize {
+        let mut essentials = [Matrix3::zeros(); MAX_SOLUTIONS];
+        let n_e = solver(b_1, b_2, &mut essentials);
+        poses_from_essentials(&essentials[..n_e], b_1, b_2, out)
+    }
 
     fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
         Vector3::new(
@@ -1467,16 +1583,27 @@ mod tests {
                     want_c[QUAD_LIN[i][j]] += q[i] * b[j];
                 }
             }
-            let got_q = mul_lin_lin(&a, &b);
-            for (g, w) in got_q.iter().zip(&want_q) {
-                assert!((g - w).abs() < 1e-15);
+            for got_q in [mul_lin_lin::<false>(&a, &b), mul_lin_lin::<true>(&a, &b)] {
+                for (g, w) in got_q.iter().zip(&want_q) {
+                    assert!((g - w).abs() < 1e-15);
+                }
             }
             // Lane 1 carries (q, b), lane 0 zeros.
             let q2: Pair<10> = std::array::from_fn(|n| [0.0, q[n]]);
             let b2: Pair<4> = std::array::from_fn(|n| [0.0, b[n]]);
-            let got_c = mul_quad_lin2(&q2, &b2);
+            let got_c = mul_quad_lin2::<false>(None, &q2, &b2);
             for (g, w) in got_c.iter().zip(&want_c) {
                 assert!((g[1] - w).abs() < 1e-15 && g[0] == 0.0);
+            }
+            // The same with the products added to an accumulator.
+            let acc: Pair<20> = std::array::from_fn(|c| [0.0, c as f64]);
+            for got in [
+                mul_quad_lin2::<false>(Some(&acc), &q2, &b2),
+                mul_quad_lin2::<true>(Some(&acc), &q2, &b2),
+            ] {
+                for (c, (g, w)) in got.iter().zip(&want_c).enumerate() {
+                    assert!((g[1] - w - c as f64).abs() < 1e-14 && g[0] == 0.0);
+                }
             }
         }
     }
@@ -1487,7 +1614,7 @@ mod tests {
         for _ in 0..100 {
             let pose = random_pose(&mut rng);
             let (b_1, b_2) = random_problem(&mut rng, &pose);
-            let Some(basis) = null_space(&b_1, &b_2) else {
+            let Some(basis) = null_space::<false>(&b_1, &b_2) else {
                 panic!("no null space");
             };
             // The true E lies in the null space: its unit coefficients.
@@ -1502,7 +1629,7 @@ mod tests {
             let a = refine_coefficients(&basis, &(a_true + noise).normalize());
             let err = (a - a_true).norm().min((a + a_true).norm());
             assert!(err < 1e-10, "refined coefficient error {err}");
-            assert!(essential_residual(&combine(&basis, &a)).norm() < 1e-13);
+            assert!(essential_residual(&combine::<false>(&basis, &a)).norm() < 1e-13);
         }
     }
 
@@ -1531,11 +1658,15 @@ mod tests {
             let d: [f64; 10] = std::array::from_fn(|i| (i + 1) as f64 * q[i + 1]);
             let split = SplitPoly::new(&q);
             let x = rng.gen_range(-3.0..3.0);
-            let (f, df) = split.eval_with_derivative(x);
             let scale = 3.0_f64.powi(10) * 10.0;
-            assert!((f - horner(&q, x)).abs() < 1e-14 * scale);
-            assert!((df - horner(&d, x)).abs() < 1e-14 * scale * 10.0);
-            assert_eq!(f, split.eval(x));
+            let (f, df) = split.eval_with_derivative::<false>(x);
+            assert!((f - horner::<false>(&q, x)).abs() < 1e-14 * scale);
+            assert!((df - horner::<false>(&d, x)).abs() < 1e-14 * scale * 10.0);
+            assert_eq!(f, split.eval::<false>(x));
+            let (f, df) = split.eval_with_derivative::<true>(x);
+            assert!((f - horner::<true>(&q, x)).abs() < 1e-14 * scale);
+            assert!((df - horner::<true>(&d, x)).abs() < 1e-14 * scale * 10.0);
+            assert_eq!(f, split.eval::<true>(x));
         }
     }
 
@@ -1572,21 +1703,26 @@ mod tests {
                 let (u, v) = (rng.gen_range(-5.0..5.0), rng.gen_range(0.1..3.0));
                 mul(&mut p, &[u * u + v * v, -2.0 * u, 1.0], &mut deg);
             }
-            let Some(sturm) = Sturm10::new(&p) else {
+            let Some(sturm) = Sturm10::new::<false>(&p) else {
                 continue; // degree drop: the generic sequence handles it
+            };
+            let Some(sturm_fma) = Sturm10::new::<true>(&p) else {
+                continue;
             };
             tested += 1;
             for _ in 0..10 {
                 let (a, b) = (rng.gen_range(-6.0..6.0), rng.gen_range(-6.0..6.0));
                 let (a, b) = if a < b { (a, b) } else { (b, a) };
                 let want = real.iter().filter(|&&r| r > a && r <= b).count() as i32;
-                let got = sturm.sign_changes(a) - sturm.sign_changes(b);
+                let got = sturm.sign_changes::<false>(a) - sturm.sign_changes::<false>(b);
+                let got_fma = sturm_fma.sign_changes::<true>(a) - sturm_fma.sign_changes::<true>(b);
                 // Roots closer than 1e-9 to an end may go either way.
                 if real
                     .iter()
                     .all(|r| (r - a).abs() > 1e-9 && (r - b).abs() > 1e-9)
                 {
                     assert_eq!(got, want, "trial {trial}: ({a}, {b}], roots {real:?}");
+                    assert_eq!(got_fma, want, "FMA, trial {trial}: ({a}, {b}]");
                 }
             }
         }
@@ -1598,6 +1734,11 @@ mod tests {
 
     #[test]
     fn real_roots_of_known_polynomials() {
+        real_roots_of_known_polynomials_with::<false>();
+        real_roots_of_known_polynomials_with::<true>();
+    }
+
+    fn real_roots_of_known_polynomials_with<const FMA: bool>() {
         // (z - 1)(z + 2)(z - 0.5)(z - 3)(z + 7)(z^2 + 1)(z - 10)(z + 0.1)(z - 0.1001)
         let real = [1.0, -2.0, 0.5, 3.0, -7.0, 10.0, -0.1, 0.1001];
         let mut p = [0.0; 11];
@@ -1619,7 +1760,7 @@ mod tests {
         }
         mul(&[1.0, 0.0, 1.0]);
         let mut roots = [0.0; 10];
-        let n = real_roots(&p, &mut roots);
+        let n = real_roots::<FMA>(&p, &mut roots);
         assert_eq!(n, real.len());
         let mut got = roots[..n].to_vec();
         got.sort_by(f64::total_cmp);
@@ -1632,280 +1773,300 @@ mod tests {
         let mut p = [0.0; 11];
         p[0] = 1.0;
         p[10] = 1.0;
-        assert_eq!(real_roots(&p, &mut roots), 0);
+        assert_eq!(real_roots::<FMA>(&p, &mut roots), 0);
         // Zero polynomial and NaN.
-        assert_eq!(real_roots(&[0.0; 11], &mut roots), 0);
-        assert_eq!(real_roots(&[f64::NAN; 11], &mut roots), 0);
+        assert_eq!(real_roots::<FMA>(&[0.0; 11], &mut roots), 0);
+        assert_eq!(real_roots::<FMA>(&[f64::NAN; 11], &mut roots), 0);
     }
 
     #[test]
     fn returned_essentials_satisfy_all_constraints() {
-        let mut rng = ChaCha8Rng::seed_from_u64(20);
-        let mut out = [Matrix3::zeros(); MAX_SOLUTIONS];
-        let mut counts = [0_usize; MAX_SOLUTIONS + 1];
-        let mut residuals = Vec::new();
-        for _ in 0..1000 {
-            let pose = random_pose(&mut rng);
-            let (b_1, b_2) = random_problem(&mut rng, &pose);
-            let n = essential_5pt(&b_1, &b_2, &mut out);
-            counts[n] += 1;
-            for e in &out[..n] {
-                assert!((e.norm() - std::f64::consts::SQRT_2).abs() < 1e-12);
-                // In the null space by construction.
-                for (p, q) in b_1.iter().zip(&b_2) {
-                    assert!(q.dot(&(e * p)).abs() < 1e-12, "epipolar residual");
+        for (path, solver) in SOLVERS {
+            let mut rng = ChaCha8Rng::seed_from_u64(20);
+            let mut out = [Matrix3::zeros(); MAX_SOLUTIONS];
+            let mut counts = [0_usize; MAX_SOLUTIONS + 1];
+            let mut residuals = Vec::new();
+            for _ in 0..1000 {
+                let pose = random_pose(&mut rng);
+                let (b_1, b_2) = random_problem(&mut rng, &pose);
+                let n = solver(&b_1, &b_2, &mut out);
+                counts[n] += 1;
+                for e in &out[..n] {
+                    assert!((e.norm() - std::f64::consts::SQRT_2).abs() < 1e-12);
+                    // In the null space by construction.
+                    for (p, q) in b_1.iter().zip(&b_2) {
+                        assert!(q.dot(&(e * p)).abs() < 1e-12, "epipolar residual");
+                    }
+                    let trace = 2.0 * e * e.transpose() * e - (e * e.transpose()).trace() * e;
+                    residuals.push(e.determinant().abs().max(trace.norm()));
                 }
-                let trace = 2.0 * e * e.transpose() * e - (e * e.transpose()).trace() * e;
-                residuals.push(e.determinant().abs().max(trace.norm()));
             }
+            let (r50, r99, rmax) = (
+                quantile(&mut residuals, 0.5),
+                quantile(&mut residuals, 0.99),
+                quantile(&mut residuals, 1.0),
+            );
+            eprintln!("{path}: solution counts {counts:?}; essential residual median {r50:.1e} p99 {r99:.1e} max {rmax:.1e}");
+            // Real roots come in even numbers (0, 2, ..., 10).
+            assert!(
+                counts.iter().skip(1).step_by(2).sum::<usize>() < 10,
+                "{path}: odd counts {counts:?}"
+            );
+            assert!(
+                counts[0] < 10,
+                "{path}: no solution in {} trials",
+                counts[0]
+            );
+            assert!(
+                r50 < 1e-13 && r99 < 1e-9 && rmax < 1e-4,
+                "{path}: {r50} {r99} {rmax}"
+            );
         }
-        let (r50, r99, rmax) = (
-            quantile(&mut residuals, 0.5),
-            quantile(&mut residuals, 0.99),
-            quantile(&mut residuals, 1.0),
-        );
-        eprintln!("solution counts {counts:?}; essential residual median {r50:.1e} p99 {r99:.1e} max {rmax:.1e}");
-        // Real roots come in even numbers (0, 2, ..., 10).
-        assert!(
-            counts.iter().skip(1).step_by(2).sum::<usize>() < 10,
-            "odd counts {counts:?}"
-        );
-        assert!(counts[0] < 10, "no solution in {} trials", counts[0]);
-        assert!(
-            r50 < 1e-13 && r99 < 1e-9 && rmax < 1e-4,
-            "{r50} {r99} {rmax}"
-        );
     }
 
     #[test]
     fn exact_on_noise_free_data_10000_trials() {
-        let trials = if cfg!(debug_assertions) { 500 } else { 10_000 };
-        let mut rng = ChaCha8Rng::seed_from_u64(21);
-        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
-        let mut essentials = [Matrix3::zeros(); MAX_SOLUTIONS];
-        let (mut rot_err, mut tr_err, mut e_err) = (Vec::new(), Vec::new(), Vec::new());
-        let mut backward = 0;
-        for _ in 0..trials {
-            let pose = random_pose(&mut rng);
-            let (b_1, b_2) = random_problem(&mut rng, &pose);
-            backward += b_1.iter().chain(&b_2).filter(|b| b.z < 0.0).count();
-            let n = relpose_5pt(&b_1, &b_2, &mut poses);
-            let (r, t) = best_error(&poses[..n], &pose);
-            rot_err.push(r);
-            tr_err.push(t);
-            // The true E is among the essential matrices.
-            let e_true = essential_from_motion(&pose).normalize();
-            let n_e = essential_5pt(&b_1, &b_2, &mut essentials);
-            let best_e = essentials[..n_e]
+        for (path, solver) in SOLVERS {
+            let trials = if cfg!(debug_assertions) { 500 } else { 10_000 };
+            let mut rng = ChaCha8Rng::seed_from_u64(21);
+            let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+            let mut essentials = [Matrix3::zeros(); MAX_SOLUTIONS];
+            let (mut rot_err, mut tr_err, mut e_err) = (Vec::new(), Vec::new(), Vec::new());
+            let mut backward = 0;
+            for _ in 0..trials {
+                let pose = random_pose(&mut rng);
+                let (b_1, b_2) = random_problem(&mut rng, &pose);
+                backward += b_1.iter().chain(&b_2).filter(|b| b.z < 0.0).count();
+                let n = relpose_with(solver, &b_1, &b_2, &mut poses);
+                let (r, t) = best_error(&poses[..n], &pose);
+                rot_err.push(r);
+                tr_err.push(t);
+                // The true E is among the essential matrices.
+                let e_true = essential_from_motion(&pose).normalize();
+                let n_e = solver(&b_1, &b_2, &mut essentials);
+                let best_e = essentials[..n_e]
+                    .iter()
+                    .map(|e| {
+                        let e = e.normalize();
+                        (e - e_true).norm().min((e + e_true).norm())
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                e_err.push(best_e);
+            }
+            let ok = rot_err
                 .iter()
-                .map(|e| {
-                    let e = e.normalize();
-                    (e - e_true).norm().min((e + e_true).norm())
-                })
-                .fold(f64::INFINITY, f64::min);
-            e_err.push(best_e);
+                .zip(&tr_err)
+                .filter(|(r, t)| **r < 1e-6 && **t < 1e-6)
+                .count();
+            let rate = ok as f64 / trials as f64;
+            eprintln!(
+                "{path}: exactness: {ok}/{trials} = {:.4}; rotation err deg median {:.2e} p99 {:.2e} max {:.2e}; \
+                 translation err deg median {:.2e} p99 {:.2e} max {:.2e}; E err median {:.2e} max {:.2e}",
+                rate,
+                quantile(&mut rot_err, 0.5),
+                quantile(&mut rot_err, 0.99),
+                quantile(&mut rot_err, 1.0),
+                quantile(&mut tr_err, 0.5),
+                quantile(&mut tr_err, 0.99),
+                quantile(&mut tr_err, 1.0),
+                quantile(&mut e_err, 0.5),
+                quantile(&mut e_err, 1.0),
+            );
+            assert!(rate >= 0.999, "{path}: success rate {rate}");
+            assert!(quantile(&mut rot_err, 0.5) < 1e-9);
+            assert!(backward > trials * 4, "backward bearings exercised");
         }
-        let ok = rot_err
-            .iter()
-            .zip(&tr_err)
-            .filter(|(r, t)| **r < 1e-6 && **t < 1e-6)
-            .count();
-        let rate = ok as f64 / trials as f64;
-        eprintln!(
-            "exactness: {ok}/{trials} = {:.4}; rotation err deg median {:.2e} p99 {:.2e} max {:.2e}; \
-             translation err deg median {:.2e} p99 {:.2e} max {:.2e}; E err median {:.2e} max {:.2e}",
-            rate,
-            quantile(&mut rot_err, 0.5),
-            quantile(&mut rot_err, 0.99),
-            quantile(&mut rot_err, 1.0),
-            quantile(&mut tr_err, 0.5),
-            quantile(&mut tr_err, 0.99),
-            quantile(&mut tr_err, 1.0),
-            quantile(&mut e_err, 0.5),
-            quantile(&mut e_err, 1.0),
-        );
-        assert!(rate >= 0.999, "success rate {rate}");
-        assert!(quantile(&mut rot_err, 0.5) < 1e-9);
-        assert!(backward > trials * 4, "backward bearings exercised");
     }
 
     #[test]
     fn backward_looking_cameras() {
-        // Both cameras look backwards (all bearings have z < 0), moving
-        // forward along +z and sideways.
-        let mut rng = ChaCha8Rng::seed_from_u64(22);
-        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
-        let mut ok = 0;
-        for _ in 0..200 {
-            let pose = RelPose {
-                rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.2),
-                translation: Vector3::new(rng.gen_range(-0.3..0.3), 0.1, 1.0),
-            };
-            let mut b_1 = [Vector3::zeros(); 5];
-            let mut b_2 = [Vector3::zeros(); 5];
-            let mut k = 0;
-            while k < 5 {
-                let dir = Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), -1.0);
-                let x_1 = dir.normalize() * rng.gen_range(4.0..20.0);
-                let x_2 = pose.transform(&x_1);
-                if x_2.z / x_2.norm() > -0.3 {
-                    continue;
+        for (path, solver) in SOLVERS {
+            // Both cameras look backwards (all bearings have z < 0), moving
+            // forward along +z and sideways.
+            let mut rng = ChaCha8Rng::seed_from_u64(22);
+            let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+            let mut ok = 0;
+            for _ in 0..200 {
+                let pose = RelPose {
+                    rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.2),
+                    translation: Vector3::new(rng.gen_range(-0.3..0.3), 0.1, 1.0),
+                };
+                let mut b_1 = [Vector3::zeros(); 5];
+                let mut b_2 = [Vector3::zeros(); 5];
+                let mut k = 0;
+                while k < 5 {
+                    let dir =
+                        Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), -1.0);
+                    let x_1 = dir.normalize() * rng.gen_range(4.0..20.0);
+                    let x_2 = pose.transform(&x_1);
+                    if x_2.z / x_2.norm() > -0.3 {
+                        continue;
+                    }
+                    b_1[k] = x_1.normalize();
+                    b_2[k] = x_2.normalize();
+                    k += 1;
                 }
-                b_1[k] = x_1.normalize();
-                b_2[k] = x_2.normalize();
-                k += 1;
+                let n = relpose_with(solver, &b_1, &b_2, &mut poses);
+                let (r, t) = best_error(&poses[..n], &pose);
+                if r < 1e-6 && t < 1e-6 {
+                    ok += 1;
+                }
             }
-            let n = relpose_5pt(&b_1, &b_2, &mut poses);
-            let (r, t) = best_error(&poses[..n], &pose);
-            if r < 1e-6 && t < 1e-6 {
-                ok += 1;
-            }
+            assert!(ok >= 196, "{path}: backward cameras: {ok}/200 exact");
         }
-        assert!(ok >= 196, "backward cameras: {ok}/200 exact");
     }
 
     #[test]
     fn noisy_accuracy() {
-        // Bearing noise of 0.1 and 1 mrad (1 mrad ~ 0.06 deg, about half a
-        // pixel). The best solution's error must be small and scale linearly
-        // with the noise (the solver adds no error of its own).
-        let trials = if cfg!(debug_assertions) { 200 } else { 2000 };
-        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
-        let mut medians = Vec::new();
-        for sigma in [1e-4, 1e-3] {
-            let mut rng = ChaCha8Rng::seed_from_u64(23);
-            let (mut rot_err, mut tr_err) = (Vec::new(), Vec::new());
-            let mut empty = 0;
-            for _ in 0..trials {
-                let pose = RelPose {
-                    rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.3),
-                    translation: unit(&mut rng),
-                };
-                let (mut b_1, mut b_2) = random_problem(&mut rng, &pose);
-                for b in b_1.iter_mut().chain(b_2.iter_mut()) {
-                    let n: Vector3<f64> = Vector3::new(
-                        rng.sample(StandardNormal),
-                        rng.sample(StandardNormal),
-                        rng.sample(StandardNormal),
-                    );
-                    *b = (*b + n * sigma).normalize();
+        for (path, solver) in SOLVERS {
+            // Bearing noise of 0.1 and 1 mrad (1 mrad ~ 0.06 deg, about half a
+            // pixel). The best solution's error must be small and scale linearly
+            // with the noise (the solver adds no error of its own).
+            let trials = if cfg!(debug_assertions) { 200 } else { 2000 };
+            let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+            let mut medians = Vec::new();
+            for sigma in [1e-4, 1e-3] {
+                let mut rng = ChaCha8Rng::seed_from_u64(23);
+                let (mut rot_err, mut tr_err) = (Vec::new(), Vec::new());
+                let mut empty = 0;
+                for _ in 0..trials {
+                    let pose = RelPose {
+                        rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.3),
+                        translation: unit(&mut rng),
+                    };
+                    let (mut b_1, mut b_2) = random_problem(&mut rng, &pose);
+                    for b in b_1.iter_mut().chain(b_2.iter_mut()) {
+                        let n: Vector3<f64> = Vector3::new(
+                            rng.sample(StandardNormal),
+                            rng.sample(StandardNormal),
+                            rng.sample(StandardNormal),
+                        );
+                        *b = (*b + n * sigma).normalize();
+                    }
+                    let n = relpose_with(solver, &b_1, &b_2, &mut poses);
+                    if n == 0 {
+                        // Noise can push a low-parallax point behind a camera.
+                        empty += 1;
+                        continue;
+                    }
+                    let (r, t) = best_error(&poses[..n], &pose);
+                    rot_err.push(r);
+                    tr_err.push(t);
                 }
-                let n = relpose_5pt(&b_1, &b_2, &mut poses);
-                if n == 0 {
-                    // Noise can push a low-parallax point behind a camera.
-                    empty += 1;
-                    continue;
-                }
-                let (r, t) = best_error(&poses[..n], &pose);
-                rot_err.push(r);
-                tr_err.push(t);
+                let empty_rate = empty as f64 / trials as f64;
+                assert!(
+                    empty_rate < 0.15,
+                    "no solution in {empty} of {trials} trials"
+                );
+                let (r50, t50) = (quantile(&mut rot_err, 0.5), quantile(&mut tr_err, 0.5));
+                let (r90, t90) = (quantile(&mut rot_err, 0.9), quantile(&mut tr_err, 0.9));
+                eprintln!(
+                    "{path}: noisy ({sigma} rad): rotation deg median {r50:.4} p90 {r90:.4}; \
+                     translation deg median {t50:.3} p90 {t90:.3}; no solution {empty_rate:.3}"
+                );
+                medians.push((r50, t50));
+                // Limits at about twice the observed values (the tail comes from
+                // ill-conditioned random five-point configurations).
+                let (r_lim, t_lim) = (1000.0 * sigma, 4000.0 * sigma);
+                assert!(r50 < r_lim && r90 < 10.0 * r_lim, "rotation {r50} {r90}");
+                assert!(t50 < t_lim && t90 < 10.0 * t_lim, "translation {t50} {t90}");
             }
-            let empty_rate = empty as f64 / trials as f64;
+            let (rot_ratio, tr_ratio) = (medians[1].0 / medians[0].0, medians[1].1 / medians[0].1);
             assert!(
-                empty_rate < 0.15,
-                "no solution in {empty} of {trials} trials"
+                (5.0..20.0).contains(&rot_ratio),
+                "rotation error scaling {rot_ratio}"
             );
-            let (r50, t50) = (quantile(&mut rot_err, 0.5), quantile(&mut tr_err, 0.5));
-            let (r90, t90) = (quantile(&mut rot_err, 0.9), quantile(&mut tr_err, 0.9));
-            eprintln!(
-                "noisy ({sigma} rad): rotation deg median {r50:.4} p90 {r90:.4}; \
-                 translation deg median {t50:.3} p90 {t90:.3}; no solution {empty_rate:.3}"
+            assert!(
+                (5.0..20.0).contains(&tr_ratio),
+                "translation error scaling {tr_ratio}"
             );
-            medians.push((r50, t50));
-            // Limits at about twice the observed values (the tail comes from
-            // ill-conditioned random five-point configurations).
-            let (r_lim, t_lim) = (1000.0 * sigma, 4000.0 * sigma);
-            assert!(r50 < r_lim && r90 < 10.0 * r_lim, "rotation {r50} {r90}");
-            assert!(t50 < t_lim && t90 < 10.0 * t_lim, "translation {t50} {t90}");
         }
-        let (rot_ratio, tr_ratio) = (medians[1].0 / medians[0].0, medians[1].1 / medians[0].1);
-        assert!(
-            (5.0..20.0).contains(&rot_ratio),
-            "rotation error scaling {rot_ratio}"
-        );
-        assert!(
-            (5.0..20.0).contains(&tr_ratio),
-            "translation error scaling {tr_ratio}"
-        );
     }
 
     #[test]
     fn degenerate_input_returns_no_solution_without_panicking() {
-        let mut rng = ChaCha8Rng::seed_from_u64(24);
-        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
-        let mut es = [Matrix3::zeros(); MAX_SOLUTIONS];
-        let pose = random_pose(&mut rng);
-        let (b_1, b_2) = random_problem(&mut rng, &pose);
+        for (path, solver) in SOLVERS {
+            let mut rng = ChaCha8Rng::seed_from_u64(24);
+            let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+            let mut es = [Matrix3::zeros(); MAX_SOLUTIONS];
+            let pose = random_pose(&mut rng);
+            let (b_1, b_2) = random_problem(&mut rng, &pose);
 
-        let mut nan = b_1;
-        nan[2].x = f64::NAN;
-        assert_eq!(essential_5pt(&nan, &b_2, &mut es), 0);
-        assert_eq!(relpose_5pt(&b_1, &nan, &mut poses), 0);
-        let mut inf = b_2;
-        inf[4].z = f64::INFINITY;
-        assert_eq!(relpose_5pt(&b_1, &inf, &mut poses), 0);
-        let mut zero = b_1;
-        zero[0] = Vector3::zeros();
-        assert_eq!(relpose_5pt(&zero, &b_2, &mut poses), 0);
-        // All five points identical, and two coincident correspondences.
-        assert_eq!(relpose_5pt(&[b_1[0]; 5], &[b_2[0]; 5], &mut poses), 0);
-        let (mut c_1, mut c_2) = (b_1, b_2);
-        c_1[3] = c_1[1];
-        c_2[3] = c_2[1];
-        assert_eq!(essential_5pt(&c_1, &c_2, &mut es), 0);
-        // Pure rotation (t = 0): any result is acceptable, but no panic and
-        // bounded output; and the same with tiny translations.
-        for scale in [0.0, 1e-12, 1e-6] {
-            for _ in 0..50 {
-                let pose = RelPose {
-                    rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.4),
-                    translation: unit(&mut rng) * scale,
-                };
-                let (b_1, b_2) = random_problem(&mut rng, &pose);
-                assert!(relpose_5pt(&b_1, &b_2, &mut poses) <= MAX_SOLUTIONS);
-                let n = essential_5pt(&b_1, &b_2, &mut es);
-                assert!(es[..n].iter().all(|e| e.iter().all(|v| v.is_finite())));
+            let mut nan = b_1;
+            nan[2].x = f64::NAN;
+            assert_eq!(solver(&nan, &b_2, &mut es), 0);
+            assert_eq!(relpose_with(solver, &b_1, &nan, &mut poses), 0);
+            let mut inf = b_2;
+            inf[4].z = f64::INFINITY;
+            assert_eq!(relpose_with(solver, &b_1, &inf, &mut poses), 0);
+            let mut zero = b_1;
+            zero[0] = Vector3::zeros();
+            assert_eq!(relpose_with(solver, &zero, &b_2, &mut poses), 0);
+            // All five points identical, and two coincident correspondences.
+            assert_eq!(
+                relpose_with(solver, &[b_1[0]; 5], &[b_2[0]; 5], &mut poses),
+                0
+            );
+            let (mut c_1, mut c_2) = (b_1, b_2);
+            c_1[3] = c_1[1];
+            c_2[3] = c_2[1];
+            assert_eq!(solver(&c_1, &c_2, &mut es), 0);
+            // Pure rotation (t = 0): any result is acceptable, but no panic and
+            // bounded output; and the same with tiny translations.
+            for scale in [0.0, 1e-12, 1e-6] {
+                for _ in 0..50 {
+                    let pose = RelPose {
+                        rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.4),
+                        translation: unit(&mut rng) * scale,
+                    };
+                    let (b_1, b_2) = random_problem(&mut rng, &pose);
+                    assert!(relpose_with(solver, &b_1, &b_2, &mut poses) <= MAX_SOLUTIONS);
+                    let n = solver(&b_1, &b_2, &mut es);
+                    assert!(es[..n].iter().all(|e| e.iter().all(|v| v.is_finite())));
+                }
             }
+            // Non-unit bearings are fine (scale does not matter).
+            let scaled_1 = b_1.map(|b| b * 3.0);
+            let n = relpose_with(solver, &scaled_1, &b_2, &mut poses);
+            let (r, t) = best_error(&poses[..n], &pose);
+            assert!(r < 1e-6 && t < 1e-6, "{path}: scaled bearings");
         }
-        // Non-unit bearings are fine (scale does not matter).
-        let scaled_1 = b_1.map(|b| b * 3.0);
-        let n = relpose_5pt(&scaled_1, &b_2, &mut poses);
-        let (r, t) = best_error(&poses[..n], &pose);
-        assert!(r < 1e-6 && t < 1e-6);
     }
 
     #[test]
     fn arbitrary_input_never_panics() {
-        // Random directions with extreme scales, repeated and antipodal
-        // points, collinear and coplanar bearings: bounded, finite output.
-        let mut rng = ChaCha8Rng::seed_from_u64(25);
-        let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
-        let mut es = [Matrix3::zeros(); MAX_SOLUTIONS];
-        let trials = if cfg!(debug_assertions) { 300 } else { 3000 };
-        for trial in 0..trials {
-            let mut b = [Vector3::zeros(); 10];
-            for (k, v) in b.iter_mut().enumerate() {
-                let scale = 10f64.powi(rng.gen_range(-11..150));
-                *v = match (trial + k) % 7 {
-                    0 => unit(&mut rng) * scale,
-                    1 => Vector3::new(1.0, 0.0, 0.0) * scale,
-                    2 => Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0),
-                    _ => unit(&mut rng),
-                };
+        for (path, solver) in SOLVERS {
+            // Random directions with extreme scales, repeated and antipodal
+            // points, collinear and coplanar bearings: bounded, finite output.
+            let mut rng = ChaCha8Rng::seed_from_u64(25);
+            let mut poses = [RelPose::identity(); MAX_SOLUTIONS];
+            let mut es = [Matrix3::zeros(); MAX_SOLUTIONS];
+            let trials = if cfg!(debug_assertions) { 300 } else { 3000 };
+            for trial in 0..trials {
+                let mut b = [Vector3::zeros(); 10];
+                for (k, v) in b.iter_mut().enumerate() {
+                    let scale = 10f64.powi(rng.gen_range(-11..150));
+                    *v = match (trial + k) % 7 {
+                        0 => unit(&mut rng) * scale,
+                        1 => Vector3::new(1.0, 0.0, 0.0) * scale,
+                        2 => Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0),
+                        _ => unit(&mut rng),
+                    };
+                }
+                if trial % 5 == 0 {
+                    b[3] = -b[1];
+                }
+                let b_1 = [b[0], b[1], b[2], b[3], b[4]];
+                let b_2 = [b[5], b[6], b[7], b[8], b[9]];
+                let n = solver(&b_1, &b_2, &mut es);
+                assert!(n <= MAX_SOLUTIONS, "{path}");
+                assert!(es[..n].iter().all(|e| e.iter().all(|v| v.is_finite())));
+                let n = relpose_with(solver, &b_1, &b_2, &mut poses);
+                assert!(poses[..n].iter().all(|p| {
+                    p.translation.iter().all(|v| v.is_finite())
+                        && p.rotation.matrix().iter().all(|v| v.is_finite())
+                }));
             }
-            if trial % 5 == 0 {
-                b[3] = -b[1];
-            }
-            let b_1 = [b[0], b[1], b[2], b[3], b[4]];
-            let b_2 = [b[5], b[6], b[7], b[8], b[9]];
-            let n = essential_5pt(&b_1, &b_2, &mut es);
-            assert!(n <= MAX_SOLUTIONS);
-            assert!(es[..n].iter().all(|e| e.iter().all(|v| v.is_finite())));
-            let n = relpose_5pt(&b_1, &b_2, &mut poses);
-            assert!(poses[..n].iter().all(|p| {
-                p.translation.iter().all(|v| v.is_finite())
-                    && p.rotation.matrix().iter().all(|v| v.is_finite())
-            }));
         }
     }
 }

@@ -81,7 +81,7 @@
 //! generic over `FMA` (see `madd`) and the whole body is compiled twice:
 //! once for the baseline target and once inside an `avx2,fma`
 //! target-feature function, picked at run time (the CPUID check is cached
-//! by the standard library). About 18.2k instructions per `essential_5pt`
+//! by the standard library). About 17.7k instructions per `essential_5pt`
 //! call with FMA, 24.5k on baseline x86-64 SSE2 (Valgrind instruction
 //! counts; baseline split: constraint matrix ~5.4k, elimination ~3.5k,
 //! Sturm construction and root isolation ~3k, Newton polishing ~3k, null
@@ -243,6 +243,8 @@ const MAX_NEWTON_ITERS: usize = 100;
 /// more than this are refined by Gauss-Newton (a few percent of them).
 const REFINE_TOL: f64 = 1e-10;
 const REFINE_ITERS: usize = 3;
+/// Refinement stops at a residual below this (rounding level for a unit `E`).
+const REFINE_FLOOR: f64 = 1e-14;
 /// Newton stops after a relative step below this (the error after that
 /// step is about its square).
 const NEWTON_TOL: f64 = 1e-8;
@@ -363,11 +365,11 @@ fn essential_from_root<const FMA: bool>(
     if !(norm.is_finite() && norm > f64::MIN_POSITIVE) {
         return None;
     }
-    let mut a = a / norm;
+    let a = a / norm;
     let mut e = combine::<FMA>(basis, &a);
-    if essential_residual(&e).norm_squared() > REFINE_TOL * REFINE_TOL {
-        a = refine_coefficients(basis, &a);
-        e = combine::<false>(basis, &a);
+    let r = essential_residual(&e);
+    if r.norm_squared() > REFINE_TOL * REFINE_TOL {
+        e = refine_coefficients(basis, &a, &e, &r).1;
     }
     Some(e * std::f64::consts::SQRT_2)
 }
@@ -416,9 +418,18 @@ fn essential_residual(e: &Matrix3<f64>) -> SVector<f64, 10> {
 /// coefficients `a` (steps tangent to the unit sphere: the constraints are
 /// homogeneous). Used for the rare roots that the univariate elimination
 /// leaves inaccurate (near-double roots of the degree-10 polynomial, whose
-/// solutions are still well separated in `(x, y, z)`). Returns `a` unchanged
-/// unless the residual decreases.
-fn refine_coefficients(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Vector4<f64> {
+/// solutions are still well separated in `(x, y, z)`). `e` and `r` are the
+/// essential matrix of `a` and its residual. Returns the refined
+/// coefficients and their essential matrix, `(a, e)` unchanged unless the
+/// residual decreases. Stops once the residual is at the rounding floor
+/// ([`REFINE_FLOOR`]), usually after one step (the constraints vanish at
+/// the solution, so Gauss-Newton converges quadratically).
+fn refine_coefficients(
+    basis: &[[f64; 9]; 4],
+    a: &Vector4<f64>,
+    e: &Matrix3<f64>,
+    r: &SVector<f64, 10>,
+) -> (Vector4<f64>, Matrix3<f64>) {
     let b: [Matrix3<f64>; 4] = basis.map(|m| Matrix3::from_row_slice(&m));
     // Orthonormal basis of the tangent space: columns m' != m of the
     // Householder reflection sending a to -+e_m.
@@ -436,12 +447,12 @@ fn refine_coefficients(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Vector4<f64> 
         }
         u
     };
-    let mut best = *a;
-    let mut best_res = essential_residual(&combine::<false>(basis, a)).norm();
-    let mut cur = *a;
+    let (mut cur, mut e, mut r) = (*a, *e, *r);
+    let mut best_res = r.norm();
     for _ in 0..REFINE_ITERS {
-        let e = combine::<false>(basis, &cur);
-        let r = essential_residual(&e);
+        if best_res <= REFINE_FLOOR {
+            break;
+        }
         let eet = e * e.transpose();
         let ete = e.transpose() * e;
         let tr = eet.trace();
@@ -464,15 +475,16 @@ fn refine_coefficients(basis: &[[f64; 9]; 4], a: &Vector4<f64>) -> Vector4<f64> 
         };
         let step = chol.solve(&(-(j_t.transpose() * r)));
         let next = (cur + u * step).normalize();
-        let res = essential_residual(&combine::<false>(basis, &next)).norm();
+        let e_next = combine::<false>(basis, &next);
+        let r_next = essential_residual(&e_next);
+        let res = r_next.norm();
         if !(res < best_res) {
             break;
         }
-        best = next;
+        (cur, e, r) = (next, e_next, r_next);
         best_res = res;
-        cur = next;
     }
-    best
+    (cur, e)
 }
 
 /// Relative poses: each real E decomposed, keeping the candidate whose triangulated depths are positive on
@@ -1626,7 +1638,9 @@ mod tests {
             });
             assert!((a_true.norm() - 1.0).abs() < 1e-12);
             let noise = Vector4::from_fn(|_, _| rng.gen_range(-1e-4..1e-4));
-            let a = refine_coefficients(&basis, &(a_true + noise).normalize());
+            let a = (a_true + noise).normalize();
+            let e = combine::<false>(&basis, &a);
+            let (a, _) = refine_coefficients(&basis, &a, &e, &essential_residual(&e));
             let err = (a - a_true).norm().min((a + a_true).norm());
             assert!(err < 1e-10, "refined coefficient error {err}");
             assert!(essential_residual(&combine::<false>(&basis, &a)).norm() < 1e-13);

@@ -72,8 +72,9 @@
 //!
 //! On noise-free random scenes (points all around the sphere) the best
 //! solution is exact to ~1e-12 degree in the median, and within 1e-6 degree
-//! in 99.9% of problems (99.92-99.95% over six seeds of 10,000; the rest
-//! are ill-conditioned configurations, errors up to ~1e-5 degree).
+//! in 99.9% of problems (99.88-99.97% over seeds 21-26 of 10,000 with
+//! FMA, 99.90-99.97% without, 99.89-99.96% before the FMA dispatch; the
+//! rest are ill-conditioned configurations, errors up to ~1e-5 degree).
 //!
 //! Cost (`benches/relpose_5pt.rs` problems): the solver is latency-bound
 //! chains of multiply-adds (Newton, Horner, the Sturm recurrence, row

@@ -50,6 +50,19 @@
 //! oldest fixes the scale, which ties the window's scale to the trajectory
 //! already published); `fixed_poses` in [`BaOptions`], at least 2.
 //!
+//! # Offset scale
+//! The poses and points are in the trajectory's length unit, which the
+//! monocular start fixes arbitrarily (`estimator.initial_baseline_m`), while
+//! the camera offsets `t_cam_rig` are known in metres. With
+//! `estimate_offset_scale` the window also solves for one factor `s` on all
+//! of them, `p_cam = r_cam_rig X_rig + s t_cam_rig`, with
+//! `d e / d s = J_pi t_cam_rig` (2x1): one more unknown after the free poses
+//! in the reduced camera system (`U_ss`, `U_ps` and `W_sl` blocks, eliminated
+//! with the points like the poses). The non-central rig makes it observable
+//! whenever the rig rotates; a central rig (all offsets zero) leaves it at 1.
+//! It is a ratio of units, not a degree of freedom of the gauge: the gauge
+//! still fixes the window's unit.
+//!
 //! # Outliers
 //! After the solve every observation with a reprojection error above
 //! `outlier_px` is dropped and a few more iterations run without it. Points

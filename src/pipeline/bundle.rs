@@ -37,6 +37,21 @@
 //! adjusted take its value (and, with `update_structure`, replace the
 //! current keyframe's structure).
 //!
+//! # Offset scale
+//! The trajectory's unit is the one `estimator.initial_baseline_m` gave the
+//! first motion, not the metre of the camera offsets (`translation_rig_cam_m`):
+//! on the built-in flight one metre is 4.23 units. Placing the cameras at
+//! their metric offsets in such a window misplaces them by that factor, and
+//! the solve fights the error instead of the drift. With
+//! `estimate_offset_scale` every solve also estimates the units per metre
+//! (`geometry::ba` module doc); the window starts the next jobs from it and
+//! hands it to the per-frame refinement ([`BaWindow::cameras`]) and to the
+//! odometry's camera centres (triangulation and resection). It starts at 1
+//! and goes back to 1 when a trajectory restarts at the initial baseline
+//! (new units); a reset that continues from the last speed keeps it.
+//! Measured on the built-in flight: 4.29 after the first solve, then
+//! 4.17-4.30 (ground truth 4.23).
+//!
 //! # Safety
 //! A result is applied only if it is plausible (finite, final RMS within
 //! `outlier_px`, at most 20 % of the observations rejected, the newest
@@ -45,14 +60,14 @@
 //! next keyframes (`restarts`). Without a plausible result the odometry
 //! simply runs as it does without bundle adjustment.
 //!
-//! # Measured (replay, 2-core machine shared with other jobs)
-//! ATE after the 7-DoF alignment, with / without (`--no-ba`): built-in
-//! flight 0.180 % / 0.266 % (offline replay is reproducible since the
-//! estimation stage waits for the job in flight), photo-textured flight (seed 7) 0.112 % /
-//! 0.144 %, 3000 frame sets 0.243 % / 0.254 %. Keyframe-window BA alone or
-//! with the per-frame refinement gives about the same on the short flights;
-//! `update_structure` helps on the synthetic point scene but made the
-//! 3000-frame flight's windows drift apart (0.54 %), hence off by default.
+//! # Measured (`replay --json`, ATE after the 7-DoF alignment)
+//! With / without (`--no-ba`), anchored tracking on: built-in flight
+//! 0.021 % / 0.257 %, photo-textured flight (seed 7) 0.046 % / 0.181 %,
+//! 3000 frame sets 0.0059 % / 0.227 %. Before the offset scale the same
+//! windows gave 0.180 %, 0.112 % and 0.243 % (and `update_structure` made the
+//! long flight drift apart: 0.54 %, hence it was off then; it is on now).
+//! Offline replay is reproducible: the estimation stage waits for the job in
+//! flight.
 
 // `!(a > b)` is deliberate throughout: it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

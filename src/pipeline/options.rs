@@ -37,6 +37,8 @@ pub struct TrackerConfig {
     pub anchored: bool,
     /// Side of the anchored template, pixels (odd, 5..=31).
     pub anchor_window: u32,
+    /// Re-align each feature every this many frames (1: every frame).
+    pub anchor_every: u32,
 }
 
 impl Default for TrackerConfig {
@@ -59,6 +61,7 @@ impl Default for TrackerConfig {
             quality_level: t.corners.quality_level.to_string().parse().unwrap_or(0.01),
             anchored: t.anchor.enabled,
             anchor_window: t.anchor.window as u32,
+            anchor_every: t.anchor.every,
         }
     }
 }
@@ -88,6 +91,7 @@ impl TrackerConfig {
             anchor: AnchorOptions {
                 enabled: self.anchored,
                 window: self.anchor_window as usize,
+                every: self.anchor_every,
                 ..d.anchor
             },
         }
@@ -110,6 +114,9 @@ impl TrackerConfig {
         }
         if !(5..=31).contains(&self.anchor_window) || self.anchor_window.is_multiple_of(2) {
             return err("anchor_window", "expected an odd window side in 5..=31");
+        }
+        if self.anchor_every == 0 || self.anchor_every > 100 {
+            return err("anchor_every", "expected 1..=100 frames");
         }
         if self.klt_max_iterations == 0 {
             return err("klt_max_iterations", "expected at least 1");

@@ -10,7 +10,12 @@
 //! between a track and its point's true projection grows to 0.2 px after 10 frames, 0.4 px
 //! after 30 and 1 px after 90 - while the estimator and the bundle adjustment treat a track as
 //! one fixed point. Aligning against the template stored when the feature was detected makes
-//! the error of every frame independent of the others: it no longer accumulates.
+//! the error of every frame independent of the others: it no longer accumulates (same example,
+//! default options: 0.031 px after 10 frames, 0.046 px after 50, 0.085 px after 100).
+//!
+//! Cost: one 15x15 affine alignment, about 2 iterations from the KLT start, every second frame
+//! per feature (`every`, the features take turns): 3.1 ms for a 300-feature 640x480 tracker
+//! frame against 2.2 ms without (criterion `frontend/tracker_frame_300_*`).
 //!
 //! # Maths
 //! The template `T(x) = I_0(p_0 + x)` is sampled (bilinearly) on the `n x n` grid
@@ -60,6 +65,9 @@ pub struct AnchorOptions {
     pub max_shift_px: f32,
     /// Largest accepted mean absolute grey-level residual (20).
     pub max_residual: f32,
+    /// Refine each feature every `every`-th frame (1: every frame). In between a track moves
+    /// by frame-to-frame KLT alone, from a refined position (2).
+    pub every: u32,
 }
 
 impl Default for AnchorOptions {
@@ -71,6 +79,7 @@ impl Default for AnchorOptions {
             epsilon_px: 0.01,
             max_shift_px: 2.0,
             max_residual: 20.0,
+            every: 2,
         }
     }
 }
@@ -83,6 +92,9 @@ impl AnchorOptions {
         }
         if self.max_iterations == 0 {
             return Err("anchor max_iterations must be >= 1");
+        }
+        if self.every == 0 {
+            return Err("anchor every must be >= 1");
         }
         let positive = |v: f32| v.is_finite() && v > 0.0;
         if !(positive(self.epsilon_px)
@@ -620,6 +632,7 @@ mod tests {
                 max_iterations: 0,
                 ..ok
             },
+            AnchorOptions { every: 0, ..ok },
             AnchorOptions {
                 epsilon_px: f32::NAN,
                 ..ok

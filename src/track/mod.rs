@@ -5,8 +5,11 @@
 //! frame with an inverse-compositional pyramidal Lucas-Kanade ([`Klt`]; 21x21 window, 3 levels,
 //! bilinear sampling, optional forward-backward check and per-feature predictions) and tops the
 //! feature set up with Shi-Tomasi corners ([`CornerDetector`], spread by grid buckets, away from
-//! existing features) when it runs low. The maths sits next to the code in [`klt`], [`corners`]
-//! and [`pyramid`].
+//! existing features) when it runs low. Every tracked position is then re-aligned against the
+//! feature's first appearance ([`anchor`]: an affine warp, Shi & Tomasi's monitoring step), so
+//! that a track stays on its wall point over its whole life instead of sliding by the sum of
+//! its frame-to-frame errors. The maths sits next to the code in [`klt`], [`anchor`],
+//! [`corners`] and [`pyramid`].
 //!
 //! Why hand-written: no maintained Rust crate has a fast, allocation-free pyramidal KLT;
 //! `image`/`imageproc` allocate per call and are several times slower than needed for three

@@ -90,6 +90,8 @@ pub struct Tracker {
     klt_out: Vec<KltResult>,
     positions: Vec<[f32; 2]>,
     next_id: u64,
+    /// Frames processed (schedules the anchored refinement).
+    frames: u64,
 }
 
 impl Tracker {
@@ -121,6 +123,7 @@ impl Tracker {
             klt_out: Vec::with_capacity(n),
             positions: Vec::with_capacity(n),
             next_id: 0,
+            frames: 0,
             opts,
         })
     }
@@ -144,6 +147,7 @@ impl Tracker {
         mut predict: impl FnMut([f32; 2]) -> [f32; 2],
     ) -> Result<&[TrackResult], TrackError> {
         let next = 1 - self.latest;
+        self.frames += 1;
         self.pyramids[next].build(image)?;
         self.results.clear();
         if self.has_frame && !self.features.is_empty() {
@@ -166,9 +170,13 @@ impl Tracker {
             let level0 = self.pyramids[next].level(0);
             for (i, (f, r)) in self.features.iter().zip(&self.klt_out).enumerate() {
                 let mut curr = r.pos;
-                if r.status == TrackStatus::Tracked && self.opts.anchor.enabled {
+                let slot = self.slots[i] as usize;
+                // Each feature is re-aligned every `every`-th frame (spread over the slots):
+                // in between it drifts by at most that many frame-to-frame steps.
+                let every = self.opts.anchor.every.max(1) as u64;
+                let due = (self.frames + slot as u64).is_multiple_of(every);
+                if r.status == TrackStatus::Tracked && self.opts.anchor.enabled && due {
                     if let Some(level) = level0 {
-                        let slot = self.slots[i] as usize;
                         match self.anchors.refine(slot, level, curr) {
                             Ok(p) => curr = p,
                             // Appearance changed too much (or never anchored): the track

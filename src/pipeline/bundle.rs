@@ -403,7 +403,10 @@ impl BaWindow {
             spare: None,
             ready: None,
             index: HashMap::new(),
-            stats: BaStats::default(),
+            stats: BaStats {
+                offset_scale: 1.0,
+                ..BaStats::default()
+            },
             rejected_in_row: 0,
         }
     }

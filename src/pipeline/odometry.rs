@@ -164,9 +164,7 @@ pub struct Odometry {
     initial_baseline_m: f64,
     min_inliers: usize,
     estimator: RigMotionEstimator,
-    /// Camera centres in the rig frame in trajectory units: the metric
-    /// centres times the bundle adjustment's offset scale (1 without it).
-    centres: Vec<Vector3<f64>>,
+    /// Camera centres in the rig frame, metres (see [`Odometry::centres`]).
     metric_centres: Vec<Vector3<f64>>,
     n_cams: usize,
     sigma_rad: f64,
@@ -225,7 +223,6 @@ impl Odometry {
             initial_baseline_m: opts.estimator.initial_baseline_m,
             min_inliers: opts.estimator.min_inliers as usize,
             estimator: RigMotionEstimator::new(&opts.estimator, rig),
-            centres: rig.centres_rig(),
             metric_centres: rig.centres_rig(),
             n_cams,
             sigma_rad: opts.odometry.bearing_sigma_px / focal,
@@ -300,7 +297,6 @@ impl Odometry {
             b.reset();
             b.forget_offset_scale();
         }
-        self.centres.clone_from(&self.metric_centres);
     }
 
     /// Processes one frame set (`cams[k]` is camera `k`; missing or `!ok`
@@ -425,7 +421,6 @@ impl Odometry {
                 // baseline: new length units.
                 if self.speed_m_s.is_none() {
                     b.forget_offset_scale();
-                    self.centres.clone_from(&self.metric_centres);
                 }
             }
         }
@@ -659,11 +654,12 @@ impl Odometry {
 
     /// Robust resection scale `(s, var_s)` of `pose` from the keyframe's points.
     fn resect(&mut self, pose: &RelPose) -> Option<(f64, f64)> {
+        let centres = self.centres();
         self.obs.clear();
         for (j, k, f) in inliers_with_points(&self.mask, &self.cam_idx, &self.kf_ref, &self.kf) {
             if let Some(o) = scale_observation(
                 pose,
-                &self.centres[k],
+                &centres[k],
                 &f.point,
                 f.var,
                 &self.b_c[j],
@@ -679,6 +675,7 @@ impl Odometry {
     /// The paper's scale: ratio of the keyframe's points to the points
     /// triangulated from (K -> c), iterated from `s0` (module doc, step 5).
     fn ratio_scale(&mut self, pose: &RelPose, s0: f64) -> Option<f64> {
+        let centres = self.centres();
         let min_angle = self.opts.min_triangulation_deg.to_radians();
         let r_k_c = pose.rotation.inverse();
         let mut s = s0;
@@ -697,7 +694,7 @@ impl Odometry {
                 let Some(t) = triangulate_metric(
                     pose,
                     s,
-                    &self.centres[k],
+                    &centres[k],
                     &self.b_k[j],
                     &self.b_c[j],
                     self.sigma_rad,
@@ -725,6 +722,8 @@ impl Odometry {
     }
 
     /// Makes frame set `c` the keyframe (module doc, step 5).
+    // `k` indexes several per-camera arrays at once.
+    #[allow(clippy::needless_range_loop)]
     fn make_keyframe(
         &mut self,
         cams: &[CameraFeatures],
@@ -734,6 +733,7 @@ impl Odometry {
         timestamp_ns: u64,
     ) {
         let min_angle = self.opts.min_triangulation_deg.to_radians();
+        let centres = self.centres();
         let t_m = pose.translation * scale;
         let (mut n, mut n_pts) = (0usize, 0usize);
         for k in 0..self.n_cams {
@@ -741,7 +741,7 @@ impl Odometry {
             let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) else {
                 continue;
             };
-            let centre = self.centres[k];
+            let centre = centres[k];
             let (mut j, end) = self.cam_range[k];
             for (i, f) in c.features.iter().enumerate() {
                 let mut point = None;
@@ -868,9 +868,6 @@ impl Odometry {
             return;
         };
         let st = b.stats();
-        for (c, m) in self.centres.iter_mut().zip(&self.metric_centres) {
-            *c = m * st.offset_scale;
-        }
         tracing::debug!(
             offset_scale = st.offset_scale,
             rms_before_px = st.last.initial_rms_px,
@@ -902,6 +899,18 @@ impl Odometry {
                 }
             }
         }
+    }
+
+    /// Camera centres in the rig frame in trajectory units: the metric
+    /// centres times the bundle adjustment's offset scale (1 without it;
+    /// `bundle` module doc, "Offset scale").
+    fn centres(&self) -> [Vector3<f64>; MAX_CAMERAS] {
+        let s = self.ba.as_ref().map_or(1.0, |b| b.offset_scale());
+        std::array::from_fn(|k| {
+            self.metric_centres
+                .get(k)
+                .map_or(Vector3::zeros(), |c| c * s)
+        })
     }
 
     /// Points of the current keyframe (for diagnostics and tests).

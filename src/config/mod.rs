@@ -201,12 +201,33 @@ fn parse_toml<T: for<'de> Deserialize<'de>>(text: &str, file: &Path) -> Result<T
     serde_path_to_error::deserialize(de).map_err(|e| {
         let key = e.path().to_string();
         let inner = e.into_inner();
+        let mut message = inner.message().trim().to_string();
+        if message.is_empty() {
+            // Some syntax errors (a control character, say) carry no message of their own.
+            message = "invalid TOML".to_string();
+        }
+        if let Some(span) = inner.span() {
+            let (line, column) = line_column(text, span.start);
+            message = format!("line {line}, column {column}: {message}");
+        }
         ConfigError {
             file: file.to_path_buf(),
             key: if key == "." { String::new() } else { key },
-            message: inner.message().trim().to_string(),
+            message,
         }
     })
+}
+
+/// 1-based line and column (in characters) of byte offset `at` of `text`.
+fn line_column(text: &str, at: usize) -> (usize, usize) {
+    let mut at = at.min(text.len());
+    while !text.is_char_boundary(at) {
+        at -= 1;
+    }
+    let before = &text[..at];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, column)
 }
 
 fn read_file(file: &Path) -> Result<String, ConfigError> {
@@ -612,6 +633,15 @@ mod tests {
     fn malformed_toml_is_an_error() {
         let e = RigConfig::from_toml_str("[[cameras]\nname=", p()).unwrap_err();
         assert!(!e.message.is_empty());
+    }
+
+    #[test]
+    fn a_control_character_is_an_error_with_its_line() {
+        // Found by tests/fuzz_config.rs: a NUL byte gave an error with no message at all.
+        let text = "[[cameras]]\nname = \"a\"\n\0\n";
+        let e = RigConfig::from_toml_str(text, p()).unwrap_err();
+        assert!(e.message.starts_with("line 3, column 1: "), "{e}");
+        assert!(e.message.len() > "line 3, column 1: ".len(), "{e}");
     }
 
     #[test]

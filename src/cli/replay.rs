@@ -201,7 +201,15 @@ fn run_source(
         ),
         None => None,
     };
-    let mut publishers = crate::publish::sinks(&cfg.publish, args.mavlink.as_deref(), args.ipc)?;
+    // Before the publishers open, so that their warnings (an iceoryx2
+    // service taken with other settings, a degraded publisher) are seen.
+    if args.realtime {
+        crate::service::logging::init("info");
+    } else if args.ipc || args.mavlink.is_some() {
+        crate::service::logging::init("warn");
+    }
+    let (mut publishers, ipc_status) =
+        crate::publish::sinks_with_status(&cfg.publish, args.mavlink.as_deref(), args.ipc)?;
     let bar = progress_bar(frames_hint, "replay");
     let mut progress = ProgressSink(bar.clone());
     let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut progress];
@@ -212,9 +220,11 @@ fn run_source(
         sinks.push(p.as_mut());
     }
     let result: Result<ReplayReport, CliError> = if args.realtime {
-        crate::service::logging::init("info");
         match crate::service::Service::builder().pipeline(builder).build() {
-            Ok(mut service) => service.run(source, &mut sinks).map_err(Into::into),
+            Ok(mut service) => {
+                service.watch_ipc(ipc_status);
+                service.run(source, &mut sinks).map_err(Into::into)
+            }
             Err(e) => Err(e.into()),
         }
     } else {

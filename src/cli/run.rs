@@ -171,8 +171,9 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         trigger = ?cfg.trigger.mode,
         "spherevo run: starting"
     );
-    let mut publishers = crate::publish::sinks(&cfg.publish, None, false)
+    let (mut publishers, ipc_status) = crate::publish::sinks_with_status(&cfg.publish, None, false)
         .map_err(|e| format!("{}: {e}", args.config.display()))?;
+    service.watch_ipc(ipc_status);
     let started = Instant::now();
     let result = {
         let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut counter];

@@ -26,7 +26,7 @@ pub mod rig_pose;
 
 use serde::{Deserialize, Serialize};
 
-pub use ipc::{IpcSink, IpcSubscriber};
+pub use ipc::{IpcSink, IpcState, IpcStatus, IpcSubscriber};
 pub use link::{Link, LinkStats, LinkUrl};
 pub use mavlink::{MavlinkSink, MountFrames};
 pub use rig_pose::RigPose;
@@ -222,23 +222,39 @@ impl PublishConfig {
 /// The publishers switched on by the config or the command line:
 /// iceoryx2 when `ipc` or `[publish.ipc] enabled`, MAVLink when
 /// `mavlink_url` is given or `[publish.mavlink] url` is set (the command
-/// line wins). Opening fails with an error naming the service, URL or
-/// device (a serial device that does not exist is an error here; one that
-/// vanishes later is reopened by the link thread).
+/// line wins). Opening MAVLink fails with an error naming the URL or device
+/// (a serial device that does not exist is an error here; one that vanishes
+/// later is reopened by the link thread). The iceoryx2 publisher never
+/// fails here (only an invalid service name does): a service that cannot be
+/// opened gives a degraded sink that retries ([`IpcSink::open_or_degraded`]),
+/// so MAVLink goes on whatever the other iceoryx2 processes do.
 pub fn sinks(
     cfg: &PublishConfig,
     mavlink_url: Option<&str>,
     ipc: bool,
 ) -> Result<Vec<Box<dyn PoseSink + Send>>, PublishError> {
+    sinks_with_status(cfg, mavlink_url, ipc).map(|(v, _)| v)
+}
+
+/// [`sinks`], and the state of the iceoryx2 publisher for the health line
+/// (`off` when it is not switched on).
+pub fn sinks_with_status(
+    cfg: &PublishConfig,
+    mavlink_url: Option<&str>,
+    ipc: bool,
+) -> Result<(Vec<Box<dyn PoseSink + Send>>, IpcStatus), PublishError> {
     let mut out: Vec<Box<dyn PoseSink + Send>> = Vec::new();
+    let mut status = IpcStatus::new();
     if ipc || cfg.ipc.enabled {
-        out.push(Box::new(IpcSink::open(&cfg.ipc)?));
+        let sink = IpcSink::open_or_degraded(&cfg.ipc)?;
+        status = sink.status();
+        out.push(Box::new(sink));
     }
     let url = mavlink_url.unwrap_or(cfg.mavlink.url.as_str());
     if !url.is_empty() {
         out.push(Box::new(MavlinkSink::open(&cfg.mavlink, url)?));
     }
-    Ok(out)
+    Ok((out, status))
 }
 
 #[cfg(test)]

@@ -7,8 +7,11 @@
 //! stalled camera shows as `fps=0`), which [`HealthLine::log`] writes as one
 //! `tracing` event (target `spherevo::health`) with the fields
 //! `fps, poses, ok, degraded, lost, inliers, latency_p50_ms, latency_p99_ms,
-//! latency_max_ms, dropped, over_budget, sink_errors, resets` (dropped,
-//! over_budget and sink_errors in the period; resets in total). In the
+//! latency_max_ms, dropped, over_budget, sink_errors, resets, ipc` (dropped,
+//! over_budget and sink_errors in the period; resets in total; `ipc` the
+//! iceoryx2 publisher's state at the end of the period: `ok`, `degraded`
+//! while its service cannot be opened and it retries, `off` when it is not
+//! switched on, see [`crate::publish::ipc`]). In the
 //! journal each field is a `FIELD=` of the entry, so
 //! `journalctl -u spherevo -o json` is machine-readable.
 //!
@@ -18,6 +21,7 @@
 use std::time::{Duration, Instant};
 
 use crate::pipeline::{LiveCounters, PoseEstimate, PoseStatus, StageCounters};
+use crate::publish::{IpcState, IpcStatus};
 
 /// Latency samples kept per period (poses beyond it still count).
 pub const MAX_SAMPLES: usize = 1024;
@@ -46,6 +50,8 @@ pub struct HealthLine {
     pub sink_errors: u64,
     /// Re-initialisations of the trajectory so far.
     pub resets: u32,
+    /// The iceoryx2 publisher at the end of the period.
+    pub ipc: IpcState,
 }
 
 impl HealthLine {
@@ -66,15 +72,26 @@ impl HealthLine {
             over_budget = self.over_budget,
             sink_errors = self.sink_errors,
             resets = self.resets,
+            ipc = self.ipc.as_str(),
             "health"
         );
     }
 
-    /// A short summary (systemd `STATUS=`).
+    /// A short summary (systemd `STATUS=`); says `ipc degraded` when so.
     pub fn status_text(&self) -> String {
         format!(
-            "{:.1} fps, {} lost, {} dropped, inliers {:.0}, latency p99 {:.1} ms, resets {}",
-            self.fps, self.lost, self.dropped, self.inliers, self.latency_p99_ms, self.resets
+            "{:.1} fps, {} lost, {} dropped, inliers {:.0}, latency p99 {:.1} ms, resets {}{}",
+            self.fps,
+            self.lost,
+            self.dropped,
+            self.inliers,
+            self.latency_p99_ms,
+            self.resets,
+            if self.ipc == IpcState::Degraded {
+                ", ipc degraded"
+            } else {
+                ""
+            }
         )
     }
 }
@@ -96,6 +113,7 @@ pub struct Health {
     inliers: u64,
     resets: u32,
     last: StageCounters,
+    ipc: Option<IpcStatus>,
 }
 
 impl Health {
@@ -114,7 +132,13 @@ impl Health {
             inliers: 0,
             resets: 0,
             last,
+            ipc: None,
         }
+    }
+
+    /// Reports the state of this iceoryx2 publisher in every line (`ipc`).
+    pub fn watch_ipc(&mut self, status: IpcStatus) {
+        self.ipc = Some(status);
     }
 
     /// The line of the period if it is over (the first call opens the first
@@ -193,6 +217,7 @@ impl Health {
             over_budget,
             sink_errors,
             resets: self.resets,
+            ipc: self.ipc.as_ref().map_or(IpcState::Off, |s| s.state()),
         };
         self.last = c;
         self.latencies.clear();
@@ -251,16 +276,33 @@ mod tests {
         assert!((line.inliers - 90.0).abs() < 1e-9);
         assert_eq!((line.latency_p50_ms, line.latency_max_ms), (5.0, 10.0));
         assert_eq!(line.resets, 0);
+        assert_eq!(line.ipc, IpcState::Off, "no iceoryx2 publisher watched");
         assert!(h.poll(ms(1500)).is_none());
         let next = h.poll(ms(2000)).unwrap();
         assert_eq!((next.poses, next.resets), (1, 1));
         assert!((next.fps - 1.0).abs() < 1e-9);
         assert!(next.status_text().contains("resets 1"));
+        assert!(!next.status_text().contains("ipc"));
         // A period without poses is a line too (a stalled source).
         let quiet = h.poll(ms(3000)).unwrap();
         assert_eq!(
             (quiet.poses, quiet.fps, quiet.latency_max_ms),
             (0, 0.0, 0.0)
         );
+    }
+
+    #[test]
+    fn the_line_carries_the_ipc_state() {
+        // A service name no one uses: the sink creates it and is open.
+        let cfg = crate::publish::IpcConfig {
+            service: format!("spherevo/test/health/{}", std::process::id()),
+            ..Default::default()
+        };
+        let sink = crate::publish::IpcSink::open_or_degraded(&cfg).unwrap();
+        let mut h = Health::new(Duration::from_secs(1), None);
+        h.watch_ipc(sink.status());
+        let line = h.take(Instant::now());
+        assert_eq!(line.ipc, IpcState::Ok);
+        assert_eq!(line.ipc.as_str(), "ok");
     }
 }

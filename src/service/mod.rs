@@ -211,6 +211,14 @@ impl Service {
         &self.pipeline
     }
 
+    /// Reports `status` (an iceoryx2 publisher's state) as the health
+    /// line's `ipc` field.
+    pub fn watch_ipc(&self, status: crate::publish::IpcStatus) {
+        if let Some(h) = lock(&self.shared.health).as_mut() {
+            h.watch_ipc(status);
+        }
+    }
+
     /// The signal that ended the last run, if one did.
     pub fn stopped_by(&self) -> Option<&'static str> {
         self.stopped_by

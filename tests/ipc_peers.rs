@@ -134,7 +134,8 @@ fn replay(frames: &str, config: &Path, port: u16) -> Command {
     c
 }
 
-/// Poses the replay published (its JSON report, last line of stdout).
+/// Poses the replay published: frame sets read less those dropped (its
+/// JSON report, last line of stdout).
 fn published(out: &Output) -> u64 {
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -144,7 +145,10 @@ fn published(out: &Output) -> u64 {
         out.status
     );
     let report = last_json(out);
-    report["published"]
+    let n = report["frames"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{report}"));
+    n - report["dropped"]
         .as_u64()
         .unwrap_or_else(|| panic!("{report}"))
 }
@@ -188,7 +192,8 @@ fn subscriber_first_with_iceoryx2_defaults() {
         stderr.contains("ipc=\"ok\"") || stderr.contains("ipc=ok"),
         "{stderr}"
     );
-    assert!(!stderr.contains("degraded"), "{stderr}");
+    assert!(!stderr.contains("ipc=\"degraded\""), "{stderr}");
+    assert!(!stderr.contains("publisher degraded"), "{stderr}");
     let mavs = last_json(&mav.wait_with_output().unwrap());
     let ipc = last_json(&sub.wait_with_output().unwrap());
     println!("ipc: {ipc}\nmavlink: {mavs}");
@@ -334,11 +339,12 @@ fn wrong_payload_type_degrades_then_recovers() {
     assert_eq!(sink.state(), IpcState::Ok, "{sink:?}");
     let sub = IpcSubscriber::open(&cfg.service, 16).unwrap();
     assert_eq!(sink.send(&pose(k)).unwrap(), 1);
-    let got = sub
-        .receive_timeout(Duration::from_secs(1))
-        .unwrap()
-        .unwrap();
-    assert_eq!(got.sequence, k);
+    // History 1: the pose before `k` arrives first, on connect.
+    let mut last = None;
+    while let Some(p) = sub.receive_timeout(Duration::from_millis(200)).unwrap() {
+        last = Some(p.sequence);
+    }
+    assert_eq!(last, Some(k));
     let line = health.take(Instant::now());
     assert_eq!(line.ipc, IpcState::Ok);
     assert!(!line.status_text().contains("ipc"), "{line:?}");

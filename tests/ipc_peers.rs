@@ -329,13 +329,26 @@ fn wrong_payload_type_degrades_then_recovers() {
     let e = sink.send(&pose(5)).unwrap_err().to_string();
     assert!(e.contains(&cfg.service) && e.contains("degraded"), "{e}");
     assert_eq!((sink.published(), sink.dropped()), (0, 6));
+    // A due attempt (still failing) costs the publishing path one open
+    // attempt, once per RETRY_INTERVAL; between attempts a clock check.
+    std::thread::sleep(RETRY_INTERVAL + Duration::from_millis(20));
+    let t0 = Instant::now();
+    sink.publish(&pose(6)).unwrap();
+    let attempt = t0.elapsed();
+    let t0 = Instant::now();
+    sink.publish(&pose(7)).unwrap();
+    let between = t0.elapsed();
+    println!("degraded publish: {attempt:?} with a due attempt, {between:?} between attempts");
+    assert!(attempt < Duration::from_millis(250), "{attempt:?}");
+    assert!(between < Duration::from_millis(1), "{between:?}");
+    assert_eq!((sink.state(), sink.dropped()), (IpcState::Degraded, 8));
     let line = health.take(Instant::now());
     assert_eq!(line.ipc, IpcState::Degraded);
     assert!(line.status_text().contains("ipc degraded"), "{line:?}");
     // The other payload type goes away: the next due attempt opens it.
     drop(wrong);
     drop(other);
-    let k = publish_until_ok(&mut sink, 6, RETRY_INTERVAL * 5);
+    let k = publish_until_ok(&mut sink, 8, RETRY_INTERVAL * 5);
     assert_eq!(sink.state(), IpcState::Ok, "{sink:?}");
     let sub = IpcSubscriber::open(&cfg.service, 16).unwrap();
     assert_eq!(sink.send(&pose(k)).unwrap(), 1);

@@ -5,7 +5,11 @@
 //! drive them the same way. Neither blocks the pipeline: the iceoryx2
 //! publisher overwrites the oldest sample of a slow subscriber, and MAVLink
 //! frames go through a bounded queue to a link thread that drops the oldest
-//! frame (and counts it) when the port cannot keep up or is gone.
+//! frame (and counts it) when the port cannot keep up or is gone. Neither
+//! fails it either: an iceoryx2 service another process created with other
+//! settings is opened with those, one that cannot be opened leaves the
+//! iceoryx2 sink degraded and retrying while MAVLink goes on (see
+//! [`ipc`], Robustness; the health line's `ipc` field).
 //!
 //! # Configuration (`[publish.ipc]`, `[publish.mavlink]`)
 //! Every key has a default; unknown keys are errors naming the key, and

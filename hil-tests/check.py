@@ -323,6 +323,33 @@ def mavlink(out, gt):
         check(ate <= 0.05 * gl, "nominal (MAVLink): ATE <= 5 % of the path")
 
 
+def record_killed(out, args):
+    """Scenario 5: `record` killed with SIGKILL mid-recording; the partial
+    bag (no footer, no summary) replays on the host: exit 0, frame sets > 0."""
+    say("scenario 5 record-killed: `spherevo record` SIGKILLed mid-recording, the partial bag replays")
+    status = open(os.path.join(out, "record-killed.status")).read().strip() \
+        if os.path.exists(os.path.join(out, "record-killed.status")) else "?"
+    say(f"    {status}")
+    check(status.endswith(" 137"), "the recorder was killed by SIGKILL (exit status 137)")
+    check(last_json(os.path.join(out, "record-killed.log")) is None,
+          "the recorder died before it finished the bag (no summary printed)")
+    bag = os.path.join(out, "killed.mcap")
+    if not os.path.exists(bag) or os.path.getsize(bag) == 0:
+        check(False, "the partial bag came back over 9p")
+        return
+    say(f"    partial bag: {os.path.getsize(bag)} bytes")
+    r = subprocess.run([args.bin, "replay", bag, "--json"], capture_output=True, text=True, timeout=240)
+    warn = [l for l in r.stderr.splitlines() if "warning" in l]
+    for l in warn[:3]:
+        say(f"    {l.strip()[:300]}")
+    j = last_json_text(r.stdout) if r.returncode == 0 else None
+    check(r.returncode == 0, f"host replay of the partial bag exits 0 (exit {r.returncode}: {r.stderr.strip()[-200:]})")
+    check(j is not None and j.get("frames", 0) > 0,
+          f"the partial bag replays frame sets ({j.get('frames') if j else None}, skipped {j.get('skipped_frames') if j else None})")
+    r = subprocess.run([args.bin, "replay", bag, "--strict"], capture_output=True, text=True, timeout=240)
+    check(r.returncode == 1 and "truncated" in r.stderr, "--strict refuses the partial bag (truncated)")
+
+
 def last_json_text(text):
     for line in reversed(text.splitlines()):
         line = line.strip()
@@ -357,6 +384,7 @@ def main():
     lost(out, args)
     mavlink(out, gt)
     say("scenario 3 gpio: " + (open(os.path.join(out, "gpio.txt")).read().strip() if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"))
+    record_killed(out, args)
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
     with open(os.path.join(out, "summary.txt"), "w") as f:
         f.write("\n".join(LINES) + "\n")

@@ -105,4 +105,20 @@ else
     echo "not run: the kernel package ships neither gpio-sim nor gpio-mockup (CONFIG_GPIO_SIM and CONFIG_GPIO_MOCKUP unset); gpio mode is covered by unit tests only" >"$OUT/gpio.txt"
 fi
 cat "$OUT/gpio.txt"
+
+# ---- 5 record killed: SIGKILL mid-recording (a battery pulled); the partial
+# bag, with no footer or summary, must still replay (checked on the host) ----
+echo "HIL-SCENARIO record-killed"
+feed "$OUT/feed-killed.log" --loop --duration 60
+event record-start
+# timeout delivers the SIGKILL itself: nothing of the recorder runs after it.
+timeout -s KILL "${HIL_KILL_AFTER_S:-10}" spherevo record --config "$CFG" \
+    --out /tmp/killed.mcap --duration 50 --json >"$OUT/record-killed.log" 2>&1
+echo "HIL: killed record status $?" | tee "$OUT/record-killed.status"
+event record-sigkill
+kill -TERM "$feeder" 2>/dev/null
+wait "$feeder"
+ls -l /tmp/killed.mcap 2>&1
+cp /tmp/killed.mcap "$OUT/killed.mcap" 2>/dev/null
+rm -f /tmp/killed.mcap
 echo "HIL: scenarios done"

@@ -80,6 +80,15 @@ pub enum BagError {
         /// Names of the missing cameras, as in `rig.toml`.
         missing: Vec<String>,
     },
+    /// Salvage mode ([`Recovery::Salvage`](super::Recovery)): a damaged
+    /// chunk or message was skipped; reading goes on.
+    #[error("{}: skipped {what}: {detail}", path.display())]
+    Skipped {
+        path: PathBuf,
+        /// What was skipped: "the chunk at byte N (K frame sets)", a message.
+        what: String,
+        detail: String,
+    },
     /// The writer was given something it cannot record (wrong image count or
     /// size, non-increasing timestamps, non-finite pose).
     #[error("{}: cannot write: {detail}", path.display())]
@@ -95,9 +104,13 @@ pub enum BagError {
 }
 
 impl BagError {
-    /// Whether reading can go on after this error (only a frame set missing a
-    /// camera); after any other error the frame-set iterator is finished.
+    /// Whether reading can go on after this error (a frame set missing a
+    /// camera, or something skipped in salvage mode); after any other error
+    /// the frame-set iterator is finished.
     pub fn is_recoverable(&self) -> bool {
-        matches!(self, BagError::IncompleteFrameSet { .. })
+        matches!(
+            self,
+            BagError::IncompleteFrameSet { .. } | BagError::Skipped { .. }
+        )
     }
 }

@@ -13,7 +13,12 @@
 //! - **Indexed**: chunk and attachment indexes in the summary section let the
 //!   reader find `rig.toml` without a scan and stream chunks in log-time order,
 //!   so a 270 MB bag (300 frame sets x 3 cameras x 300 KB) is read one chunk
-//!   (a few MB) at a time.
+//!   (one frame set) at a time.
+//! - **Crash-safe**: the writer puts `rig.toml`, the schemas and the channels
+//!   at the start and syncs every frame set as its own chunk, so a recording
+//!   cut off (SIGKILL, power loss) loses at most the set being written; the
+//!   reader's salvage mode ([`Recovery::Salvage`]) reads such a bag, and one
+//!   with damaged chunks, by a linear scan (`reader` module doc).
 //!
 //! # Layout (the contract of `shared/DESIGN.md`, section "Bag")
 //! | topic | schema | content |
@@ -42,10 +47,11 @@
 mod error;
 pub mod proto;
 mod reader;
+mod scan;
 mod writer;
 
 pub use error::BagError;
-pub use reader::{BagReader, FrameSetRecord, FrameSets};
+pub use reader::{BagReader, FrameSetRecord, FrameSets, Recovery, SalvageNote};
 pub use writer::BagWriter;
 
 /// Topic of camera `i`'s images.
@@ -63,6 +69,9 @@ pub const WORLD_FRAME: &str = "world";
 pub const MONO8: &str = "mono8";
 /// MCAP message and schema encoding of every channel.
 pub const PROTOBUF: &str = "protobuf";
+
+/// Length of the MCAP magic at both ends of the file.
+pub(crate) const MAGIC_LEN: u64 = 8;
 
 /// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320), as MCAP uses for its
 /// summary, attachment, chunk and data-section checksums.

@@ -15,10 +15,31 @@
 //! and checks the chunk's CRC), and merges messages by `(log time, chunk,
 //! position)`: a message is released once no chunk still to be read can hold
 //! an earlier one, so overlapping chunks are ordered too. Messages with one log
-//! time form a frame set. Memory: one chunk (4 MB in spherevo's bags) plus its
-//! decoded images; no memory map (the crate has no `unsafe`) and no full read.
+//! time form a frame set. Memory: one chunk (one frame set in spherevo's
+//! bags, at most 4 MB) plus its decoded images; no memory map (the crate has
+//! no `unsafe`) and no full read.
+//!
+//! # Salvage ([`Recovery::Salvage`])
+//! [`BagReader::open`] is strict: a bag without a valid footer and summary is
+//! refused and the first damaged chunk ends the stream. With
+//! [`BagReader::open_with`]`(path, Recovery::Salvage)`:
+//! - a bag whose footer or summary is missing or damaged (a recording cut
+//!   off) is opened by a linear scan of its records from the start magic
+//!   (`scan` module): the `rig.toml` attachment, the schemas and channels
+//!   (top-level, or in the first chunks, where the `mcap` writer puts them)
+//!   and every complete chunk before the first incomplete or invalid record.
+//!   [`BagReader::salvage_note`] says why and where the bag ends;
+//! - a chunk that fails its CRC, decompression or parsing is skipped whole
+//!   (its messages are buffered until the chunk has been checked), and the
+//!   iterator yields [`BagError::Skipped`] naming its byte offset and the
+//!   frame sets lost, counted from the chunk's message index records
+//!   ("unknown" if those are damaged too); a malformed or misplaced message
+//!   is skipped the same way;
+//! - a frame set left without a camera's image is dropped
+//!   ([`BagError::IncompleteFrameSet`], as in strict mode);
+//! - [`FrameSets::skipped_frame_sets`] counts the frame sets lost, each once.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -30,6 +51,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use prost::Message as _;
 
 use super::proto::{self, PoseInFrame, RawImage};
+use super::scan::{indexed_log_times, scan, ChunkEntry, Scan};
 use super::writer::rig_attachment_path;
 use super::{
     crc32, image_topic, BagError, GROUND_TRUTH_TOPIC, MONO8, PROTOBUF, RIG_ATTACHMENT, WORLD_FRAME,
@@ -44,10 +66,10 @@ const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
 /// Largest summary section accepted (a 1 GB bag has a few hundred kB).
 const MAX_SUMMARY: u64 = 256 << 20;
 /// Largest attachment `rig.toml` accepted.
-const MAX_RIG_ATTACHMENT: u64 = 16 << 20;
+pub(super) const MAX_RIG_ATTACHMENT: u64 = 16 << 20;
 /// Largest chunk (compressed or not) or record accepted: far above an
 /// 8192 x 8192 mono8 image (64 MiB), far below what would exhaust memory.
-const MAX_RECORD: u64 = 512 << 20;
+pub(super) const MAX_RECORD: u64 = 512 << 20;
 /// Tolerance on the norm of a ground-truth quaternion.
 const QUATERNION_NORM_TOL: f64 = 1e-3;
 
@@ -76,24 +98,72 @@ struct CameraSpec {
     height: usize,
 }
 
+/// How [`BagReader::open_with`] treats a damaged bag.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Recovery {
+    /// Refuse a bag without a valid footer and summary; the first damaged
+    /// chunk or message ends the stream with an error.
+    #[default]
+    Strict,
+    /// Read what can be read; see "Salvage" in the module doc.
+    Salvage,
+}
+
+/// How a bag without a usable footer or summary was opened: by a linear scan.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SalvageNote {
+    /// Why the footer and summary could not be used.
+    pub reason: String,
+    /// Where the scan stopped: the end of what is read of the bag.
+    pub end: u64,
+    /// The file's size.
+    pub file_len: u64,
+    /// Why the scan stopped there.
+    pub stop: String,
+    /// Chunks found before `end`.
+    pub chunks: usize,
+}
+
+impl std::fmt::Display for SalvageNote {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}; salvaging by a linear scan: the bag ends at byte {} of {} ({}), {} complete chunks before it",
+            self.reason, self.end, self.file_len, self.stop, self.chunks
+        )
+    }
+}
+
 /// An opened bag: its rig and channels, checked; see the module doc.
 #[derive(Debug)]
 pub struct BagReader {
     path: PathBuf,
+    recovery: Recovery,
+    file_len: u64,
     rig: RigConfig,
     cameras: Vec<CameraSpec>,
     roles: HashMap<u16, Role>,
     ground_truth_channel: Option<u16>,
-    /// Chunk indexes in reading order (first log time, then file position).
-    chunks: Vec<ChunkIndex>,
+    /// Chunks in reading order (first log time, then file position).
+    chunks: Vec<ChunkEntry>,
     stats: Option<mcap::records::Statistics>,
+    /// Frame sets listed by the message indexes (salvaged bags, no statistics).
+    indexed_frame_sets: Option<u64>,
+    salvage: Option<SalvageNote>,
 }
 
 impl BagReader {
-    /// Opens and checks a bag. Fails, naming the file, if it is not MCAP, is
-    /// truncated or corrupt, has no summary, lacks or has an invalid
+    /// Opens and checks a bag, strictly. Fails, naming the file, if it is not
+    /// MCAP, is truncated or corrupt, has no summary, lacks or has an invalid
     /// `rig.toml`, or lacks a camera's image channel.
     pub fn open(path: &Path) -> Result<Self, BagError> {
+        Self::open_with(path, Recovery::Strict)
+    }
+
+    /// Opens and checks a bag; with [`Recovery::Salvage`] a bag whose footer
+    /// or summary is missing or damaged is opened by a linear scan (see the
+    /// module doc). The rig and channel checks are the same in both modes.
+    pub fn open_with(path: &Path, recovery: Recovery) -> Result<Self, BagError> {
         let ctx = Ctx { path };
         let mut file = File::open(path).map_err(|e| ctx.io("cannot open the bag", e))?;
         let file_len = file
@@ -101,31 +171,156 @@ impl BagReader {
             .map_err(|e| ctx.io("cannot stat the bag", e))?
             .len();
         check_start_magic(&ctx, &mut file, file_len)?;
-        let footer = read_footer(&ctx, &mut file, file_len)?;
-        let summary = read_summary(&ctx, &mut file, file_len, &footer)?;
-        let chunks = check_chunk_indexes(&ctx, &summary, footer.summary_start)?;
-        let rig = read_rig(&ctx, &mut file, &summary, footer.summary_start)?;
-        let cameras: Vec<CameraSpec> = rig
-            .cameras
-            .iter()
-            .enumerate()
-            .map(|(i, c)| CameraSpec {
-                name: c.name.clone(),
-                topic: image_topic(i),
-                width: c.width as usize,
-                height: c.height as usize,
-            })
-            .collect();
-        let (roles, ground_truth_channel) = check_channels(&ctx, &summary, &cameras)?;
+        match open_indexed(&ctx, &mut file, file_len) {
+            Ok((summary, chunks, data_end)) => {
+                let rig = read_rig(&ctx, &mut file, &summary, data_end)?;
+                let cameras = camera_specs(&rig);
+                let (roles, ground_truth_channel) = check_channels(&ctx, &summary, &cameras)?;
+                Ok(Self {
+                    path: path.to_path_buf(),
+                    recovery,
+                    file_len,
+                    rig,
+                    cameras,
+                    roles,
+                    ground_truth_channel,
+                    chunks,
+                    stats: summary.stats,
+                    indexed_frame_sets: None,
+                    salvage: None,
+                })
+            }
+            Err(e) if recovery == Recovery::Salvage && index_damage(&e) => {
+                let reason = match &e {
+                    BagError::Truncated { detail, .. } => format!("truncated: {detail}"),
+                    BagError::Corrupt { detail, .. } => format!("corrupt: {detail}"),
+                    BagError::Unsupported { detail, .. } => format!("unsupported: {detail}"),
+                    other => other.to_string(),
+                };
+                let found = scan(&ctx, &mut file, file_len)?;
+                Self::open_scanned(&ctx, file, file_len, found, reason)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Builds the reader from a linear scan (salvage).
+    fn open_scanned(
+        ctx: &Ctx,
+        mut file: File,
+        file_len: u64,
+        found: Scan,
+        reason: String,
+    ) -> Result<Self, BagError> {
+        let note = SalvageNote {
+            reason,
+            end: found.end,
+            file_len,
+            stop: found.stop.clone(),
+            chunks: found.chunks.len(),
+        };
+        let rig = match found.rigs.as_slice() {
+            [one] => rig_from_body(ctx, one.offset, &one.body)?,
+            [] => {
+                return Err(ctx.missing_rig(format!(
+                    "none in the bag before byte {} ({note})",
+                    found.end
+                )))
+            }
+            many => {
+                return Err(ctx.missing_rig(format!("{} attachments have that name", many.len())))
+            }
+        };
+        let cameras = camera_specs(&rig);
+        let mut chunks = found.chunks;
+        chunks.sort_by_key(|c| (c.index.message_start_time, c.index.chunk_start_offset));
+        // Schemas and channels: top-level records, then those in the chunks
+        // (where the `mcap` writer puts them) up to the first chunk with
+        // messages, further only while a camera's channel is still missing.
+        let mut schemas: Vec<mcap::Schema<'static>> = found.schemas;
+        let mut channels: Vec<mcap::records::Channel> = found.channels;
+        let mut by_file_order: Vec<&ChunkEntry> = chunks.iter().collect();
+        by_file_order.sort_by_key(|c| c.index.chunk_start_offset);
+        for entry in by_file_order {
+            let has_all_cameras = |channels: &[mcap::records::Channel]| {
+                cameras
+                    .iter()
+                    .all(|cam| channels.iter().any(|c| c.topic == cam.topic))
+            };
+            let mut saw_message = false;
+            let mut found_schemas = Vec::new();
+            let mut found_channels = Vec::new();
+            let read = read_chunk_records(&mut file, ctx, &entry.index, |opcode, data| {
+                match opcode {
+                    op::MESSAGE => saw_message = true,
+                    op::SCHEMA | op::CHANNEL => match mcap::parse_record(opcode, data) {
+                        Ok(Record::Schema { header, data }) => found_schemas.push(mcap::Schema {
+                            id: header.id,
+                            name: header.name,
+                            encoding: header.encoding,
+                            data: std::borrow::Cow::Owned(data.into_owned()),
+                        }),
+                        Ok(Record::Channel(c)) => found_channels.push(c),
+                        _ => {}
+                    },
+                    _ => {}
+                }
+                Ok(())
+            });
+            if read.is_ok() {
+                for s in found_schemas {
+                    if !schemas.iter().any(|have| have.id == s.id) {
+                        schemas.push(s);
+                    }
+                }
+                for c in found_channels {
+                    if !channels.iter().any(|have| have.id == c.id) {
+                        channels.push(c);
+                    }
+                }
+            }
+            if saw_message && has_all_cameras(&channels) {
+                break;
+            }
+        }
+        let mut summary = mcap::Summary::default();
+        for s in schemas {
+            summary.schemas.insert(s.id, Arc::new(s));
+        }
+        add_channels(ctx, &mut summary, channels)?;
+        let (roles, ground_truth_channel) = check_channels(ctx, &summary, &cameras)?;
+        let mut indexed = 0u64;
+        for c in &chunks {
+            if let Some(span) = c.message_indexes {
+                let is_camera = |id| matches!(roles.get(&id), Some(Role::Camera(_)));
+                if let Some(t) = indexed_log_times(ctx, &mut file, file_len, span, is_camera) {
+                    indexed += t.len() as u64;
+                }
+            }
+        }
         Ok(Self {
-            path: path.to_path_buf(),
+            path: ctx.path.to_path_buf(),
+            recovery: Recovery::Salvage,
+            file_len,
             rig,
             cameras,
             roles,
             ground_truth_channel,
             chunks,
-            stats: summary.stats,
+            stats: None,
+            indexed_frame_sets: Some(indexed),
+            salvage: Some(note),
         })
+    }
+
+    /// How the bag was salvaged, if it had no usable footer or summary.
+    pub fn salvage_note(&self) -> Option<&SalvageNote> {
+        self.salvage.as_ref()
+    }
+
+    /// The mode the bag was opened in.
+    pub fn recovery(&self) -> Recovery {
+        self.recovery
     }
 
     /// The bag file.
@@ -150,16 +345,25 @@ impl BagReader {
             .unwrap_or(0)
     }
 
-    /// Whether the bag has ground-truth poses (a `/rig/ground_truth` channel with messages).
+    /// Whether the bag has ground-truth poses (a `/rig/ground_truth` channel
+    /// with messages; in a salvaged bag, a ground-truth channel).
     pub fn has_ground_truth(&self) -> bool {
-        self.ground_truth_channel
-            .is_some_and(|id| self.count_of(id) > 0)
+        match self.stats {
+            Some(_) => self
+                .ground_truth_channel
+                .is_some_and(|id| self.count_of(id) > 0),
+            None => self.ground_truth_channel.is_some(),
+        }
     }
 
     /// Number of frame sets according to the summary statistics: the largest
     /// image count of any camera (0 without statistics). Sets missing a camera
-    /// still count.
+    /// still count. In a salvaged bag: the frame sets the message indexes of
+    /// its complete chunks list.
     pub fn frame_set_count(&self) -> u64 {
+        if let Some(n) = self.indexed_frame_sets {
+            return n;
+        }
         self.roles
             .iter()
             .filter(|(_, r)| matches!(r, Role::Camera(_)))
@@ -185,25 +389,82 @@ impl BagReader {
         Ok(FrameSets {
             path: self.path.clone(),
             file,
+            file_len: self.file_len,
+            recovery: self.recovery,
             chunks: self.chunks.clone(),
             next_chunk: 0,
             queue: BTreeMap::new(),
             cameras: self.cameras.clone(),
             roles: self.roles.clone(),
+            schemas: HashMap::new(),
             message_counts: vec![0; self.cameras.len() + 1],
             pending: None,
             done: false,
+            warnings: VecDeque::new(),
+            lost_times: BTreeSet::new(),
+            chunk_messages: Vec::new(),
         })
     }
 }
 
+/// Whether an error of the footer/summary path means damage a linear scan
+/// may get around (not an I/O error).
+fn index_damage(e: &BagError) -> bool {
+    matches!(
+        e,
+        BagError::Truncated { .. } | BagError::Corrupt { .. } | BagError::Unsupported { .. }
+    )
+}
+
+fn camera_specs(rig: &RigConfig) -> Vec<CameraSpec> {
+    rig.cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| CameraSpec {
+            name: c.name.clone(),
+            topic: image_topic(i),
+            width: c.width as usize,
+            height: c.height as usize,
+        })
+        .collect()
+}
+
+/// The footer/summary path: footer, summary, chunk indexes; returns the
+/// summary, the chunks in reading order and the end of the data section.
+fn open_indexed(
+    ctx: &Ctx,
+    file: &mut File,
+    file_len: u64,
+) -> Result<(mcap::Summary, Vec<ChunkEntry>, u64), BagError> {
+    if file_len < MAGIC.len() as u64 + FOOTER_AND_MAGIC {
+        return Err(ctx.truncated(format!(
+            "{file_len} bytes, shorter than the smallest MCAP file"
+        )));
+    }
+    let footer = read_footer(ctx, file, file_len)?;
+    let summary = read_summary(ctx, file, file_len, &footer)?;
+    let chunks = check_chunk_indexes(ctx, &summary, footer.summary_start)?;
+    let chunks = chunks
+        .into_iter()
+        .map(|index| {
+            let start = index.message_index_offsets.values().min().copied();
+            let message_indexes = start.map(|s| (s, index.message_index_length));
+            ChunkEntry {
+                index,
+                message_indexes,
+            }
+        })
+        .collect();
+    Ok((summary, chunks, footer.summary_start))
+}
+
 /// Names the bag in errors.
-struct Ctx<'a> {
-    path: &'a Path,
+pub(super) struct Ctx<'a> {
+    pub path: &'a Path,
 }
 
 impl Ctx<'_> {
-    fn io(&self, what: &str, source: std::io::Error) -> BagError {
+    pub(super) fn io(&self, what: &str, source: std::io::Error) -> BagError {
         BagError::Io {
             path: self.path.to_path_buf(),
             what: what.into(),
@@ -216,7 +477,7 @@ impl Ctx<'_> {
             detail: detail.into(),
         }
     }
-    fn corrupt(&self, detail: impl Into<String>) -> BagError {
+    pub(super) fn corrupt(&self, detail: impl Into<String>) -> BagError {
         BagError::Corrupt {
             path: self.path.to_path_buf(),
             detail: detail.into(),
@@ -243,7 +504,7 @@ impl Ctx<'_> {
     }
 
     /// Reads `len` bytes at `offset` (already checked to lie in the file).
-    fn read_at(
+    pub(super) fn read_at(
         &self,
         file: &mut File,
         offset: u64,
@@ -278,7 +539,7 @@ fn check_start_magic(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<(), Ba
             detail: "it does not start with the MCAP magic bytes".into(),
         });
     }
-    if file_len < MAGIC.len() as u64 + FOOTER_AND_MAGIC {
+    if file_len < MAGIC.len() as u64 {
         return Err(ctx.truncated(format!(
             "{file_len} bytes, shorter than the smallest MCAP file"
         )));
@@ -293,13 +554,13 @@ struct Footer {
     summary_crc: u32,
 }
 
-fn u64_at(b: &[u8], at: usize) -> u64 {
+pub(super) fn u64_at(b: &[u8], at: usize) -> u64 {
     let mut a = [0u8; 8];
     a.copy_from_slice(&b[at..at + 8]);
     u64::from_le_bytes(a)
 }
 
-fn u32_at(b: &[u8], at: usize) -> u32 {
+pub(super) fn u32_at(b: &[u8], at: usize) -> u32 {
     let mut a = [0u8; 4];
     a.copy_from_slice(&b[at..at + 4]);
     u32::from_le_bytes(a)
@@ -427,6 +688,16 @@ fn read_summary(
             _ => {}
         }
     }
+    add_channels(ctx, &mut summary, channels)?;
+    Ok(summary)
+}
+
+/// Adds channel records to `summary`, resolving their schemas.
+fn add_channels(
+    ctx: &Ctx,
+    summary: &mut mcap::Summary,
+    channels: Vec<mcap::records::Channel>,
+) -> Result<(), BagError> {
     for c in channels {
         let schema = match c.schema_id {
             0 => None,
@@ -448,7 +719,7 @@ fn read_summary(
             return Err(ctx.corrupt(format!("channel id {} is declared twice", c.id)));
         }
     }
-    Ok(summary)
+    Ok(())
 }
 
 /// Checks every chunk index against the data section and returns them in
@@ -522,8 +793,8 @@ impl<'a> Fields<'a> {
 }
 
 /// The fields of an attachment record body that the reader checks.
-struct AttachmentFields<'a> {
-    name: &'a [u8],
+pub(super) struct AttachmentFields<'a> {
+    pub name: &'a [u8],
     data: &'a [u8],
     /// End of the CRC's coverage (everything before the CRC field).
     crc_end: usize,
@@ -534,7 +805,7 @@ struct AttachmentFields<'a> {
 
 /// Splits an attachment body: log_time u64, create_time u64, name,
 /// media_type, data_len u64, data, crc u32 (of everything before it).
-fn parse_attachment(body: &[u8]) -> Option<AttachmentFields<'_>> {
+pub(super) fn parse_attachment(body: &[u8]) -> Option<AttachmentFields<'_>> {
     let mut fields = Fields { b: body, pos: 0 };
     fields.u64()?;
     fields.u64()?;
@@ -598,11 +869,17 @@ fn read_rig(
         )));
     }
     let rec = ctx.read_at(file, at, index.length, "the rig.toml attachment")?;
-    let bad = |what: &str| ctx.corrupt(format!("rig.toml attachment at byte {at}: {what}"));
     if rec[0] != op::ATTACHMENT || u64_at(&rec, 1) != index.length - 9 {
-        return Err(bad("not an attachment record of the indexed length"));
+        return Err(ctx.corrupt(format!(
+            "rig.toml attachment at byte {at}: not an attachment record of the indexed length"
+        )));
     }
-    let body = &rec[9..];
+    rig_from_body(ctx, at, &rec[9..])
+}
+
+/// Checks and parses the body of the `rig.toml` attachment record at byte `at`.
+fn rig_from_body(ctx: &Ctx, at: u64, body: &[u8]) -> Result<RigConfig, BagError> {
+    let bad = |what: &str| ctx.corrupt(format!("rig.toml attachment at byte {at}: {what}"));
     let AttachmentFields {
         name,
         data,
@@ -748,16 +1025,75 @@ struct Pending {
 pub struct FrameSets {
     path: PathBuf,
     file: File,
-    chunks: Vec<ChunkIndex>,
+    file_len: u64,
+    recovery: Recovery,
+    chunks: Vec<ChunkEntry>,
     next_chunk: usize,
     /// Decoded messages not yet released, by (log time, chunk, position).
     queue: BTreeMap<(u64, usize, usize), Queued>,
     cameras: Vec<CameraSpec>,
     roles: HashMap<u16, Role>,
+    /// Schemas declared inside chunks (channels added while streaming).
+    schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
     /// Messages released per camera, then ground truth (message indexes in errors).
     message_counts: Vec<u64>,
     pending: Option<Pending>,
     done: bool,
+    /// Salvage: what was skipped, yielded before the next frame set.
+    warnings: VecDeque<BagError>,
+    /// Salvage: log times of the frame sets counted as lost.
+    lost_times: BTreeSet<u64>,
+    /// The messages of the chunk being read, queued once the chunk checks out.
+    chunk_messages: Vec<(u64, Queued)>,
+}
+
+/// Reads the chunk record that `index` points to with `mcap`'s sans-io
+/// reader (decompression, CRC check) and hands every record in it to
+/// `on_record`. The chunk's messages are only trustworthy once this returns
+/// `Ok` (the CRC is checked at the end).
+fn read_chunk_records(
+    file: &mut File,
+    ctx: &Ctx,
+    index: &ChunkIndex,
+    mut on_record: impl FnMut(u8, &[u8]) -> Result<(), BagError>,
+) -> Result<(), BagError> {
+    let at = index.chunk_start_offset;
+    if index.uncompressed_size > MAX_RECORD || index.chunk_length > MAX_RECORD {
+        return Err(ctx.corrupt(format!(
+            "chunk at byte {at} claims {} bytes ({} uncompressed), more than {MAX_RECORD}",
+            index.chunk_length, index.uncompressed_size
+        )));
+    }
+    let mut remaining = index.chunk_length;
+    file.seek(SeekFrom::Start(at))
+        .map_err(|e| ctx.io("cannot seek to a chunk", e))?;
+    let options = LinearReaderOptions::default()
+        .with_skip_start_magic(true)
+        .with_skip_end_magic(true)
+        .with_validate_chunk_crcs(true)
+        .with_record_length_limit(MAX_RECORD as usize);
+    let mut reader = LinearReader::new_with_options(options);
+    while let Some(event) = reader.next_event() {
+        let event = event.map_err(|e| ctx.corrupt(format!("chunk at byte {at}: {e}")))?;
+        match event {
+            LinearReadEvent::ReadRequest(need) => {
+                let want = need.min(usize::try_from(remaining).unwrap_or(usize::MAX));
+                let buf = reader.insert(want);
+                let n = file
+                    .read(buf)
+                    .map_err(|e| ctx.io("cannot read a chunk", e))?;
+                if n == 0 && want > 0 {
+                    return Err(
+                        ctx.truncated(format!("the file ends inside the chunk at byte {at}"))
+                    );
+                }
+                remaining -= n as u64;
+                reader.notify_read(n);
+            }
+            LinearReadEvent::Record { opcode, data } => on_record(opcode, data)?,
+        }
+    }
+    Ok(())
 }
 
 impl FrameSets {
@@ -765,63 +1101,121 @@ impl FrameSets {
         Ctx { path: &self.path }
     }
 
-    /// Reads chunk `k` and queues its decoded messages.
+    /// Frame sets lost so far (each counted once, by log time): those listed
+    /// by the message indexes of skipped chunks, and those dropped for a
+    /// missing image. A skipped chunk whose message indexes are damaged too
+    /// adds nothing (its count is unknown).
+    pub fn skipped_frame_sets(&self) -> u64 {
+        self.lost_times.len() as u64
+    }
+
+    /// Counts the frame set at `t` as lost (once).
+    fn lose(&mut self, t: u64) {
+        self.lost_times.insert(t);
+    }
+
+    /// Reads chunk `k` and queues its decoded messages. In salvage mode a
+    /// damaged chunk is skipped whole and reported in `warnings`.
     fn load_chunk(&mut self, k: usize) -> Result<(), BagError> {
-        let Some(index) = self.chunks.get(k) else {
+        let Some(entry) = self.chunks.get(k) else {
             return Ok(());
         };
-        let at = index.chunk_start_offset;
-        let mut remaining = index.chunk_length;
+        let at = entry.index.chunk_start_offset;
         let ctx = Ctx { path: &self.path };
-        self.file
-            .seek(SeekFrom::Start(at))
-            .map_err(|e| ctx.io("cannot seek to a chunk", e))?;
-        let options = LinearReaderOptions::default()
-            .with_skip_start_magic(true)
-            .with_skip_end_magic(true)
-            .with_validate_chunk_crcs(true)
-            .with_record_length_limit(MAX_RECORD as usize);
-        let mut reader = LinearReader::new_with_options(options);
-        let mut position = 0usize;
-        while let Some(event) = reader.next_event() {
-            let event = event.map_err(|e| ctx.corrupt(format!("chunk at byte {at}: {e}")))?;
-            match event {
-                LinearReadEvent::ReadRequest(need) => {
-                    let want = need.min(usize::try_from(remaining).unwrap_or(usize::MAX));
-                    let buf = reader.insert(want);
-                    let n = self
-                        .file
-                        .read(buf)
-                        .map_err(|e| ctx.io("cannot read a chunk", e))?;
-                    if n == 0 && want > 0 {
-                        return Err(
-                            ctx.truncated(format!("the file ends inside the chunk at byte {at}"))
-                        );
+        let roles = &mut self.roles;
+        let cameras = &self.cameras;
+        let schemas = &mut self.schemas;
+        let messages = &mut self.chunk_messages;
+        messages.clear();
+        let mut new_channels = Vec::new();
+        let read = read_chunk_records(&mut self.file, &ctx, &entry.index, |opcode, data| {
+            match opcode {
+                op::MESSAGE => {}
+                op::SCHEMA | op::CHANNEL => {
+                    match mcap::parse_record(opcode, data) {
+                        Ok(Record::Schema { header, data }) => {
+                            let schema = mcap::Schema {
+                                id: header.id,
+                                name: header.name,
+                                encoding: header.encoding,
+                                data: std::borrow::Cow::Owned(data.into_owned()),
+                            };
+                            schemas.entry(schema.id).or_insert(Arc::new(schema));
+                        }
+                        Ok(Record::Channel(c)) => new_channels.push(c),
+                        _ => {}
                     }
-                    remaining -= n as u64;
-                    reader.notify_read(n);
+                    return Ok(());
                 }
-                LinearReadEvent::Record { opcode, data } => {
-                    if opcode != op::MESSAGE {
-                        continue;
-                    }
-                    let record = mcap::parse_record(opcode, data).map_err(|e| {
-                        ctx.corrupt(format!("message record in the chunk at byte {at}: {e}"))
-                    })?;
-                    let Record::Message { header, data } = record else {
-                        continue;
-                    };
-                    let Some(&role) = self.roles.get(&header.channel_id) else {
-                        continue; // a channel spherevo does not use
-                    };
-                    let decoded = decode(&self.cameras, role, header.log_time, &data);
-                    self.queue
-                        .insert((header.log_time, k, position), Queued { role, decoded });
-                    position += 1;
-                }
+                _ => return Ok(()),
             }
+            let record = mcap::parse_record(opcode, data).map_err(|e| {
+                ctx.corrupt(format!("message record in the chunk at byte {at}: {e}"))
+            })?;
+            let Record::Message { header, data } = record else {
+                return Ok(());
+            };
+            let Some(&role) = roles.get(&header.channel_id) else {
+                return Ok(()); // a channel spherevo does not use
+            };
+            let decoded = decode(cameras, role, header.log_time, &data);
+            messages.push((header.log_time, Queued { role, decoded }));
+            Ok(())
+        });
+        match read {
+            Ok(()) => {
+                // Channels declared in the chunk (the ground truth's, declared
+                // with its first pose): only one spherevo uses and the
+                // summary did not list.
+                for c in new_channels {
+                    if roles.contains_key(&c.id) || c.topic != GROUND_TRUTH_TOPIC {
+                        continue;
+                    }
+                    let channel = mcap::Channel {
+                        id: c.id,
+                        topic: c.topic,
+                        schema: schemas.get(&c.schema_id).cloned(),
+                        message_encoding: c.message_encoding,
+                        metadata: c.metadata,
+                    };
+                    if check_schema_of(&ctx, &channel, proto::POSE_IN_FRAME_SCHEMA).is_ok() {
+                        roles.insert(c.id, Role::GroundTruth);
+                    }
+                }
+                for (position, (t, q)) in messages.drain(..).enumerate() {
+                    self.queue.insert((t, k, position), q);
+                }
+                Ok(())
+            }
+            Err(e) if self.recovery == Recovery::Salvage && !matches!(e, BagError::Io { .. }) => {
+                messages.clear();
+                let span = entry.message_indexes;
+                let lost = span.and_then(|span| {
+                    let is_camera = |id| matches!(roles.get(&id), Some(Role::Camera(_)));
+                    indexed_log_times(&ctx, &mut self.file, self.file_len, span, is_camera)
+                });
+                let what = match &lost {
+                    Some(t) => format!("the chunk at byte {at} ({} frame sets)", t.len()),
+                    None => format!("the chunk at byte {at} (frame sets: unknown)"),
+                };
+                let detail = match &e {
+                    BagError::Corrupt { detail, .. } | BagError::Truncated { detail, .. } => {
+                        detail.clone()
+                    }
+                    other => other.to_string(),
+                };
+                self.warnings.push_back(BagError::Skipped {
+                    path: self.path.clone(),
+                    what,
+                    detail,
+                });
+                for t in lost.into_iter().flatten() {
+                    self.lose(t);
+                }
+                Ok(())
+            }
+            Err(e) => Err(e),
         }
-        Ok(())
     }
 
     /// The next message in log-time order, loading chunks as needed.
@@ -871,7 +1265,12 @@ impl FrameSets {
     fn step(&mut self) -> Result<Option<Result<FrameSetRecord, BagError>>, BagError> {
         let Some((log_time, queued)) = self.next_message()? else {
             self.done = true;
-            return Ok(self.pending.take().map(|set| self.finish_set(set)));
+            let finished = self.pending.take().map(|set| self.finish_set(set));
+            if let Some(Err(BagError::IncompleteFrameSet { timestamp_ns, .. })) = &finished {
+                let t = *timestamp_ns;
+                self.lose(t);
+            }
+            return Ok(finished);
         };
         let (slot, topic) = match queued.role {
             Role::Camera(i) => (i, self.cameras[i].topic.clone()),
@@ -886,15 +1285,37 @@ impl FrameSets {
             log_time_ns: log_time,
             detail,
         };
-        let decoded = queued.decoded.map_err(&bad)?;
+        let salvage = self.recovery == Recovery::Salvage;
+        // Salvage: a bad message is skipped (its frame set then lacks it).
+        let skip = |e: BagError| BagError::Skipped {
+            path: self.path.clone(),
+            what: format!("{topic} message #{index} (log time {log_time} ns)"),
+            detail: match e {
+                BagError::BadMessage { detail, .. } | BagError::Corrupt { detail, .. } => detail,
+                other => other.to_string(),
+            },
+        };
+        let decoded = match queued.decoded.map_err(&bad) {
+            Ok(d) => d,
+            Err(e) if salvage => {
+                self.warnings.push_back(skip(e));
+                return Ok(None);
+            }
+            Err(e) => return Err(e),
+        };
         let mut finished = None;
         match &self.pending {
             Some(p) if p.timestamp_ns == log_time => {}
             Some(p) if log_time < p.timestamp_ns => {
-                return Err(self.ctx().corrupt(format!(
+                let e = self.ctx().corrupt(format!(
                     "{topic} message #{index} at {log_time} ns comes after {} ns: chunk index times are wrong",
                     p.timestamp_ns
-                )));
+                ));
+                if salvage {
+                    self.warnings.push_back(skip(e));
+                    return Ok(None);
+                }
+                return Err(e);
             }
             _ => {
                 let fresh = Pending {
@@ -906,24 +1327,38 @@ impl FrameSets {
             }
         }
         let duplicate = || bad("a second message at this log time".into());
+        let mut problem = None;
         if let Some(p) = self.pending.as_mut() {
             match (queued.role, decoded) {
                 (Role::Camera(i), Decoded::Image(img)) => {
                     if p.images[i].is_some() {
-                        return Err(duplicate());
+                        problem = Some(duplicate());
+                    } else {
+                        p.images[i] = Some(img);
                     }
-                    p.images[i] = Some(img);
                 }
                 (Role::GroundTruth, Decoded::Pose(pose)) => {
                     if p.ground_truth.is_some() {
-                        return Err(duplicate());
+                        problem = Some(duplicate());
+                    } else {
+                        p.ground_truth = Some(pose);
                     }
-                    p.ground_truth = Some(pose);
                 }
-                _ => return Err(bad("decoded as the wrong message type".into())),
+                _ => problem = Some(bad("decoded as the wrong message type".into())),
             }
         }
-        Ok(finished.map(|set| self.finish_set(set)))
+        if let Some(e) = problem {
+            if !salvage {
+                return Err(e);
+            }
+            self.warnings.push_back(skip(e));
+        }
+        let finished = finished.map(|set| self.finish_set(set));
+        if let Some(Err(BagError::IncompleteFrameSet { timestamp_ns, .. })) = &finished {
+            let t = *timestamp_ns;
+            self.lose(t);
+        }
+        Ok(finished)
     }
 }
 
@@ -931,7 +1366,13 @@ impl Iterator for FrameSets {
     type Item = Result<FrameSetRecord, BagError>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        while !self.done {
+        loop {
+            if let Some(w) = self.warnings.pop_front() {
+                return Some(Err(w));
+            }
+            if self.done {
+                return None;
+            }
             match self.step() {
                 Ok(Some(item)) => return Some(item),
                 Ok(None) => {}
@@ -943,7 +1384,6 @@ impl Iterator for FrameSets {
                 }
             }
         }
-        None
     }
 }
 

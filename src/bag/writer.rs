@@ -10,6 +10,19 @@
 //! [`finish`](BagWriter::finish) writes the summary (indexes, statistics) and
 //! syncs the file; a bag dropped without `finish` still gets its summary from
 //! the `mcap` writer's `Drop`, but I/O errors are then lost.
+//!
+//! # Crash safety
+//! A recorder can die without `finish` (SIGKILL, power cut): the file then
+//! has no footer and no summary, and the reader salvages it by scanning its
+//! records from the start (see the reader's module doc). So that such a file
+//! still describes itself and loses at most one frame set:
+//! - the start of the file holds the header, the `rig.toml` attachment and a
+//!   small chunk with the schemas and image channels (finished at
+//!   [`create`](BagWriter::create));
+//! - every frame set is its own chunk: [`write_frame_set`](BagWriter::write_frame_set)
+//!   finishes the chunk, flushes the buffer and `fdatasync`s the file
+//!   ([`File::sync_data`]) before it returns, so what it acknowledged is on
+//!   disk.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -26,8 +39,10 @@ use super::{
 use crate::config::RigConfig;
 use crate::track::image::ImageView;
 
-/// Target uncompressed chunk size: one frame set of three 640x480 images
-/// (0.9 MB) fits in a chunk, and a reader holds only a few MB at a time.
+/// Upper bound on the uncompressed chunk size: every frame set is its own
+/// chunk anyway (see "Crash safety"); a set larger than this (three 8-bit
+/// images above 1.4 Mpixel each) is split into several chunks, so a reader
+/// holds only a few MB at a time.
 const CHUNK_SIZE: u64 = 4 << 20;
 
 struct CameraChannel {
@@ -41,6 +56,9 @@ struct CameraChannel {
 pub struct BagWriter {
     path: PathBuf,
     mcap: mcap::Writer<BufWriter<File>>,
+    /// A second handle on the bag's file, to sync it after each chunk (the
+    /// first one is inside the `mcap` writer).
+    sync_handle: File,
     cameras: Vec<CameraChannel>,
     ground_truth_channel: Option<u16>,
     last_timestamp_ns: Option<u64>,
@@ -66,6 +84,11 @@ impl BagWriter {
         let file = File::create(path).map_err(|source| BagError::Io {
             path: path_buf.clone(),
             what: "cannot create the bag".into(),
+            source,
+        })?;
+        let sync_handle = file.try_clone().map_err(|source| BagError::Io {
+            path: path_buf.clone(),
+            what: "cannot duplicate the bag's file handle".into(),
             source,
         })?;
         let mcap_err = |what: &str| {
@@ -110,9 +133,10 @@ impl BagWriter {
                 channel_id,
             });
         }
-        Ok(Self {
+        let mut writer = Self {
             path: path_buf,
             mcap,
+            sync_handle,
             cameras,
             ground_truth_channel: None,
             last_timestamp_ns: None,
@@ -122,6 +146,29 @@ impl BagWriter {
                 ..Default::default()
             },
             encoded: Vec::new(),
+        };
+        // The schemas and channels go into a chunk of their own, so that the
+        // start of a cut-off bag describes it.
+        writer.sync_chunk(None)?;
+        Ok(writer)
+    }
+
+    /// Finishes the open chunk (the frame set at `timestamp_ns`, or the
+    /// schemas and channels), flushes it and syncs the file's data.
+    fn sync_chunk(&mut self, timestamp_ns: Option<u64>) -> Result<(), BagError> {
+        let what = |verb: &str| match timestamp_ns {
+            Some(t) => format!("cannot {verb} the chunk of the frame set at {t} ns"),
+            None => format!("cannot {verb} the chunk of the schemas and channels"),
+        };
+        self.mcap.flush().map_err(|source| BagError::Mcap {
+            path: self.path.clone(),
+            what: what("write"),
+            source,
+        })?;
+        self.sync_handle.sync_data().map_err(|source| BagError::Io {
+            path: self.path.clone(),
+            what: what("sync"),
+            source,
         })
     }
 
@@ -184,7 +231,7 @@ impl BagWriter {
         }
         self.last_timestamp_ns = Some(timestamp_ns);
         self.frame_sets += 1;
-        Ok(())
+        self.sync_chunk(Some(timestamp_ns))
     }
 
     fn check_frame_set(

@@ -8,6 +8,8 @@
 //! `rotation_error_deg` compares the estimate with them; otherwise it is
 //! `null`. `--out FILE` writes the bag's rig with the estimated rotations;
 //! `--json` prints DESIGN.md's calibrate object as the last stdout line.
+//! A damaged bag is salvaged (warnings name what was skipped) unless
+//! `--strict`.
 
 use std::path::PathBuf;
 
@@ -32,6 +34,10 @@ pub struct CalibrateArgs {
     /// Smallest rotation of a motion (frame pair), degrees.
     #[arg(long, default_value_t = CalibrateOptions::default().min_rotation_deg)]
     pub min_rotation_deg: f64,
+    /// Refuses a damaged bag (no footer, a chunk failing its CRC) instead
+    /// of salvaging what can be read of it.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 pub fn run(args: &CalibrateArgs) -> Result<CalibrationReport, CliError> {
@@ -42,7 +48,7 @@ pub fn run(args: &CalibrateArgs) -> Result<CalibrationReport, CliError> {
         )
         .into());
     }
-    let source = BagSource::open(&args.bag)?;
+    let source = BagSource::open_with(&args.bag, super::replay::recovery(args.strict))?;
     let rig_cfg = source.rig().clone();
     let simulated = source.has_ground_truth();
     let rig = Rig::from_cameras(&rig_cfg.cameras);

@@ -19,6 +19,10 @@
 //! seconds after the start and reopens it then, as a camera (or its
 //! feeder) that vanishes and comes back; the report gives the actual close
 //! and reopen times on `CLOCK_MONOTONIC`, the time base of the captures.
+//!
+//! # Damaged bags
+//! A bag cut off or with damaged chunks is salvaged (every intact frame set
+//! is fed, each skipped part is a warning on stderr) unless `--strict`.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -28,7 +32,7 @@ use std::time::{Duration, Instant};
 use clap::Args;
 
 use super::CliError;
-use crate::bag::BagReader;
+use crate::bag::{BagReader, Recovery};
 use crate::camera::{monotonic_ns, V4l2Output};
 use crate::track::GrayImage;
 
@@ -63,6 +67,10 @@ pub struct FeedArgs {
     /// Print a JSON summary as the last line of stdout.
     #[arg(long)]
     pub json: bool,
+    /// Refuses a damaged bag (no footer, a chunk failing its CRC) instead
+    /// of salvaging what can be read of it.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 /// `--outage CAM:FROM:TO`.
@@ -146,7 +154,11 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     if !(args.rate.is_finite() && args.rate > 0.0 && args.rate <= 100.0) {
         return Err(format!("--rate: expected a factor in (0, 100], got {}", args.rate).into());
     }
-    let reader = BagReader::open(&args.bag)?;
+    let recovery = super::replay::recovery(args.strict);
+    let reader = BagReader::open_with(&args.bag, recovery)?;
+    if let Some(note) = reader.salvage_note() {
+        eprintln!("spherevo: warning: {}: {note}", args.bag.display());
+    }
     let rig = reader.rig().clone();
     if args.devices.len() != rig.cameras.len() {
         return Err(format!(
@@ -177,8 +189,15 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     let mut times: Vec<u64> = Vec::new();
     let mut frames: Vec<Vec<GrayImage>> = Vec::new();
     let mut bytes = 0usize;
-    for rec in reader.frame_sets()? {
-        let rec = rec?;
+    let mut sets = reader.frame_sets()?;
+    for rec in sets.by_ref() {
+        let rec = match rec {
+            Err(e) if recovery == Recovery::Salvage && e.is_recoverable() => {
+                eprintln!("spherevo: warning: {e}");
+                continue;
+            }
+            r => r?,
+        };
         let imgs: Vec<GrayImage> = rec
             .images
             .into_iter()
@@ -196,6 +215,14 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
         }
         times.push(rec.timestamp_ns);
         frames.push(imgs);
+    }
+    if sets.skipped_frame_sets() > 0 {
+        eprintln!(
+            "spherevo: warning: {}: recovered {} frame sets, {} lost to damage",
+            args.bag.display(),
+            times.len(),
+            sets.skipped_frame_sets()
+        );
     }
     if times.is_empty() {
         return Err(format!("{}: the bag has no frame sets", args.bag.display()).into());
@@ -379,6 +406,7 @@ mod tests {
             duration: None,
             outage: vec![],
             json: false,
+            strict: false,
         };
         let e = run(&args).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/flight.mcap"), "{e}");

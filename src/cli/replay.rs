@@ -20,13 +20,20 @@
 //! latency), `--tum`/`--tum-gt` trajectories, `--plot` a top and side view of
 //! both trajectories (SVG), and with `--json` DESIGN.md's replay object as
 //! the last line of stdout.
+//!
+//! A damaged bag (cut off, chunks failing their CRC) is salvaged: every
+//! complete, intact frame set is replayed, each skipped part is a warning,
+//! and `skipped_frames` (summary and JSON) counts the frame sets lost.
+//! `--strict` refuses such a bag instead.
 
 use std::path::PathBuf;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::bag::Recovery;
 use crate::config::{Config, Rig, RigConfig};
 use crate::pipeline::{
     eval::write_tum_file, BagSource, FrameSource, MemorySource, Mode, PipelineBuilder,
@@ -79,6 +86,10 @@ pub struct ReplayArgs {
     /// for comparison.
     #[arg(long)]
     pub no_ba: bool,
+    /// Refuses a damaged bag (no footer, a chunk failing its CRC) instead
+    /// of salvaging what can be read of it.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 /// A pose sink that advances the progress bar.
@@ -121,14 +132,18 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
     if args.no_ba {
         cfg.estimator.ba.enabled = false;
     }
+    let mut skipped_frames = 0;
     let report = match &args.bag {
         Some(path) => {
-            let source = BagSource::open(path)?;
+            let source = BagSource::open_with(path, recovery(args.strict))?;
             let rig_cfg = source.rig().clone();
             check_rig(&cfg, &rig_cfg, explicit);
             cfg.cameras = rig_cfg.cameras.clone();
             let n = source.frame_set_count();
-            run_source(args, &cfg, &Rig::from_cameras(&rig_cfg.cameras), source, n)?
+            let skipped = source.skipped_counter();
+            let report = run_source(args, &cfg, &Rig::from_cameras(&rig_cfg.cameras), source, n)?;
+            skipped_frames = skipped.load(Ordering::Relaxed);
+            report
         }
         None => {
             if args.frames < 2 {
@@ -174,10 +189,22 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
             .map_err(|e| format!("{}: cannot write the plot: {e}", p.display()))?;
     }
     print!("{}", summary(&report, args.realtime));
+    println!("skipped frame sets (damaged bag): {skipped_frames}");
     if args.json {
-        println!("{}", report.to_json());
+        let mut json = report.to_json();
+        json["skipped_frames"] = skipped_frames.into();
+        println!("{json}");
     }
     Ok(report)
+}
+
+/// `--strict` refuses a damaged bag; otherwise it is salvaged.
+pub(crate) fn recovery(strict: bool) -> Recovery {
+    if strict {
+        Recovery::Strict
+    } else {
+        Recovery::Salvage
+    }
 }
 
 fn run_source(

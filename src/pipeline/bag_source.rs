@@ -5,10 +5,18 @@
 //! first bad record ends the stream with [`SourceError::Bag`], which names
 //! the bag and the record (see [`crate::bag`]): `replay` reports it and exits
 //! non-zero, after publishing every pose before it.
+//!
+//! Opened with [`Recovery::Salvage`], a bag cut off or with damaged chunks
+//! is read as far as it can be: each skipped part and dropped frame set is a
+//! warning on stderr naming the bag and the byte offset, the stream goes
+//! on, and [`BagSource::skipped_counter`] counts the frame sets lost (the
+//! replay JSON's `skipped_frames`).
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
-use crate::bag::{BagError, BagReader, FrameSets};
+use crate::bag::{BagError, BagReader, FrameSets, Recovery};
 use crate::config::RigConfig;
 
 use super::{FrameSet, FrameSource, SourceError};
@@ -18,18 +26,42 @@ pub struct BagSource {
     reader: BagReader,
     sets: FrameSets,
     next_sequence: u64,
+    skipped: Arc<AtomicU64>,
+    /// Warnings printed so far (salvage), for the closing line.
+    warned: bool,
 }
 
 impl BagSource {
-    /// Opens and checks the bag (see [`BagReader::open`]).
+    /// Opens and checks the bag strictly (see [`BagReader::open`]).
     pub fn open(path: &Path) -> Result<Self, BagError> {
-        let reader = BagReader::open(path)?;
+        Self::open_with(path, Recovery::Strict)
+    }
+
+    /// Opens and checks the bag (see [`BagReader::open_with`]); a salvaged
+    /// bag is announced on stderr.
+    pub fn open_with(path: &Path, recovery: Recovery) -> Result<Self, BagError> {
+        let reader = BagReader::open_with(path, recovery)?;
+        let warned = match reader.salvage_note() {
+            Some(note) => {
+                eprintln!("spherevo: warning: {}: {note}", path.display());
+                true
+            }
+            None => false,
+        };
         let sets = reader.frame_sets()?;
         Ok(Self {
             reader,
             sets,
             next_sequence: 0,
+            skipped: Arc::new(AtomicU64::new(0)),
+            warned,
         })
+    }
+
+    /// Frame sets lost to damage so far (salvage), readable after the
+    /// source has been handed to a pipeline.
+    pub fn skipped_counter(&self) -> Arc<AtomicU64> {
+        self.skipped.clone()
     }
 
     /// The rig the bag was recorded with.
@@ -49,9 +81,31 @@ impl BagSource {
 
 impl FrameSource for BagSource {
     fn next_frame_set(&mut self) -> Option<Result<FrameSet, SourceError>> {
-        let record = match self.sets.next()? {
-            Ok(r) => r,
-            Err(e) => return Some(Err(SourceError::Bag(Box::new(e)))),
+        let salvage = self.reader.recovery() == Recovery::Salvage;
+        let record = loop {
+            let item = self.sets.next();
+            self.skipped
+                .store(self.sets.skipped_frame_sets(), Ordering::Relaxed);
+            match item {
+                Some(Ok(r)) => break r,
+                Some(Err(e)) if salvage && e.is_recoverable() => {
+                    eprintln!("spherevo: warning: {e}");
+                    self.warned = true;
+                }
+                Some(Err(e)) => return Some(Err(SourceError::Bag(Box::new(e)))),
+                None => {
+                    if self.warned {
+                        self.warned = false;
+                        eprintln!(
+                            "spherevo: warning: {}: recovered {} frame sets, {} lost to damage",
+                            self.reader.path().display(),
+                            self.next_sequence,
+                            self.sets.skipped_frame_sets()
+                        );
+                    }
+                    return None;
+                }
+            }
         };
         let sequence = self.next_sequence;
         self.next_sequence += 1;

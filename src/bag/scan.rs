@@ -197,15 +197,15 @@ pub(super) fn scan(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<Scan, Ba
             op::ATTACHMENT => {
                 if len <= MAX_RIG_ATTACHMENT {
                     let body = c.read(ctx, len)?;
-                    match parse_attachment(&body) {
-                        Some(a) if a.name == RIG_ATTACHMENT.as_bytes() => {
-                            out.rigs.push(RigRecord { offset: at, body })
-                        }
-                        Some(_) => {}
+                    let is_rig = match parse_attachment(&body) {
+                        Some(a) => a.name == RIG_ATTACHMENT.as_bytes(),
                         None => {
                             stop(&mut out, at, invalid("attachment fields overrun it"), false);
                             break;
                         }
+                    };
+                    if is_rig {
+                        out.rigs.push(RigRecord { offset: at, body });
                     }
                 } else {
                     c.skip(ctx, len)?;

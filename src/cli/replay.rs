@@ -189,7 +189,9 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
             .map_err(|e| format!("{}: cannot write the plot: {e}", p.display()))?;
     }
     print!("{}", summary(&report, args.realtime));
-    println!("skipped frame sets (damaged bag): {skipped_frames}");
+    if args.bag.is_some() {
+        println!("skipped frame sets (damaged bag): {skipped_frames}");
+    }
     if args.json {
         let mut json = report.to_json();
         json["skipped_frames"] = skipped_frames.into();

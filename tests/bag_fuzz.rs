@@ -14,8 +14,8 @@
 //! the interesting inputs are structured edits of one real file, which a
 //! 40-line mutator expresses directly and deterministically (a failing case
 //! prints its seed and is re-run by `SPHEREVO_FUZZ_SEED`), with no
-//! shrinking machinery to slow the CI run. `CASES` = 300 run in CI (about
-//! 10 s in release); `SPHEREVO_FUZZ_CASES` raises it for a longer session.
+//! shrinking machinery to slow the CI run. `CASES` = 1000 run in CI (about
+//! 5 s in release); `SPHEREVO_FUZZ_CASES` raises it for a longer session.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -27,7 +27,7 @@ use spherevo::bag::{BagReader, BagWriter, Recovery};
 use spherevo::config::RigConfig;
 use spherevo::track::GrayImage;
 
-const CASES: u64 = 300;
+const CASES: u64 = 1000;
 const FRAME_SETS: usize = 8;
 
 struct Rng(u64);
@@ -45,42 +45,45 @@ impl Rng {
     }
 }
 
-/// One structured edit of `b`.
-fn mutate(b: &mut Vec<u8>, rng: &mut Rng) -> String {
+/// One structured edit of `b`; returns what it did and the first byte it
+/// changed.
+fn mutate(b: &mut Vec<u8>, rng: &mut Rng) -> (String, usize) {
     let n = b.len();
     match rng.below(6) {
         0 => {
             let k = 1 + rng.below(4);
+            let mut first = n;
             for _ in 0..k {
                 let at = rng.below(n);
                 b[at] ^= 1 << rng.below(8);
+                first = first.min(at);
             }
-            format!("{k} bit flips")
+            (format!("{k} bit flips"), first)
         }
         1 => {
             let at = rng.below(n);
             b.truncate(at);
-            format!("truncated at {at}")
+            (format!("truncated at {at}"), at)
         }
         2 => {
             let (from, to, len) = (rng.below(n), rng.below(n), 1 + rng.below(4096));
             let len = len.min(n - from).min(n - to);
             let part = b[from..from + len].to_vec();
             b[to..to + len].copy_from_slice(&part);
-            format!("{len} bytes from {from} copied over {to}")
+            (format!("{len} bytes from {from} copied over {to}"), to)
         }
         3 => {
             let (from, to, len) = (rng.below(n), rng.below(n), 1 + rng.below(4096));
             let len = len.min(n - from);
             let part = b[from..from + len].to_vec();
             b.splice(to..to, part);
-            format!("{len} bytes from {from} inserted at {to}")
+            (format!("{len} bytes from {from} inserted at {to}"), to)
         }
         4 => {
             let (at, len) = (rng.below(n), 1 + rng.below(512));
             let len = len.min(n - at);
             b[at..at + len].fill(0);
-            format!("{len} bytes zeroed at {at}")
+            (format!("{len} bytes zeroed at {at}"), at)
         }
         _ => {
             // Random bytes, often over a length field (record headers are
@@ -90,9 +93,27 @@ fn mutate(b: &mut Vec<u8>, rng: &mut Rng) -> String {
             for v in &mut b[at..at + len] {
                 *v = rng.next() as u8;
             }
-            format!("{len} random bytes at {at}")
+            (format!("{len} random bytes at {at}"), at)
         }
     }
+}
+
+/// End of the chunk of the first frame set: the bag's head (header,
+/// `rig.toml`, the schemas and channels chunk) and one frame set.
+fn end_of_first_set(bytes: &[u8]) -> usize {
+    let (mut pos, mut chunks) = (8, 0);
+    while pos + 9 <= bytes.len() {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        let opcode = bytes[pos];
+        pos += 9 + len;
+        if opcode == 0x06 {
+            chunks += 1;
+            if chunks == 2 {
+                return pos;
+            }
+        }
+    }
+    panic!("the bag has fewer than two chunks");
 }
 
 fn write_bag(path: &Path) {
@@ -180,17 +201,21 @@ fn mutated_bags_never_panic_hang_or_overallocate() {
         });
     }
     let path = dir.join("mutated.mcap");
-    let (mut salvaged_any, mut salvaged_sets) = (0, 0);
+    let intact_head = end_of_first_set(&bytes);
+    let (mut salvaged_any, mut salvaged_sets, mut after_head) = (0, 0, 0);
     for case in 0..cases {
         let seed = first_seed.map_or(0x5EED_0000 + case, |s: u64| s + case);
         let mut rng = Rng(seed | 1);
         let mut b = bytes.clone();
         let mut what = Vec::new();
+        let mut first = usize::MAX;
         for _ in 0..1 + rng.below(3) {
             if b.is_empty() {
                 break;
             }
-            what.push(mutate(&mut b, &mut rng));
+            let (did, at) = mutate(&mut b, &mut rng);
+            what.push(did);
+            first = first.min(at);
         }
         let what = format!("seed {seed}: {}", what.join(", "));
         std::fs::write(&path, &b).unwrap();
@@ -202,16 +227,21 @@ fn mutated_bags_never_panic_hang_or_overallocate() {
         // Salvage reads at least what strict mode reads before its error
         // (minus a set left incomplete by a skipped message).
         assert!(salvage + 1 >= strict, "{what}: strict {strict}, salvage {salvage}");
+        // Damage only after the first frame set: salvage reads at least it.
+        if first >= intact_head {
+            after_head += 1;
+            assert!(salvage >= 1, "{what}: nothing salvaged");
+        }
         salvaged_any += (salvage > 0) as u64;
         salvaged_sets += salvage;
     }
     eprintln!(
-        "bag fuzz: {cases} cases in {:.1} s; {salvaged_any} salvaged something, {salvaged_sets} frame sets in all; peak RSS {:?} KiB",
+        "bag fuzz: {cases} cases in {:.1} s ({after_head} damaged only after the first set); \
+         {salvaged_any} salvaged something, {salvaged_sets} frame sets in all; peak RSS {:?} KiB",
         t0.elapsed().as_secs_f64(),
         peak_rss_kib()
     );
-    // Most single edits leave most of the bag readable in salvage mode.
-    assert!(salvaged_any * 10 >= cases * 7, "{salvaged_any} of {cases}");
+    assert!(after_head * 4 >= cases, "{after_head} of {cases}: the edits miss the data");
     if let Some(kib) = peak_rss_kib() {
         assert!(kib < 256 << 10, "peak RSS {kib} KiB");
     }

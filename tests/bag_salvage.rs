@@ -180,12 +180,21 @@ fn a_writer_that_never_finished_leaves_every_written_set_readable() {
     assert_eq!(note.end, note.file_len, "{note}");
     assert_eq!(reader.frame_set_count(), 6);
     assert_eq!(salvaged_sets(&path), (6, 0));
-    // Cut anywhere: every set whose chunk is whole is read, none other.
+    // Cut anywhere: every set whose chunk is whole is read, none other
+    // (its message index records, after the chunk, may be cut).
     let bytes = std::fs::read(&path).unwrap();
+    let chunk_ends: Vec<usize> = chunk_records(&bytes)[1..]
+        .iter()
+        .map(|&(at, len)| at + len)
+        .collect();
+    assert_eq!(chunk_ends.len(), 6);
+    for (k, &end) in chunk_ends.iter().enumerate() {
+        assert!(end <= sizes[k + 1] as usize && end > sizes[k] as usize);
+    }
     let cut = dir.join("cut.mcap");
-    for end in (sizes[0] as usize..bytes.len()).step_by(97) {
+    for end in (sizes[0] as usize..bytes.len()).step_by(41) {
         std::fs::write(&cut, &bytes[..end]).unwrap();
-        let whole = sizes[1..].iter().filter(|&&s| s as usize <= end).count() as u64;
+        let whole = chunk_ends.iter().filter(|&&e| e <= end).count() as u64;
         assert_eq!(salvaged_sets(&cut), (whole, 0), "cut at {end} of {}", bytes.len());
     }
     // Cut inside the rig attachment or the channels: refused, naming why.

@@ -1,7 +1,8 @@
 //! `spherevo sim` and `spherevo replay` as users run them: a rendered bag
 //! replayed end to end (JSON, TUM files, plot), the PNG folder export, and
 //! bad bags (truncated, garbage, wrong frame size) refused with an error
-//! naming the bag, a non-zero exit and no panic.
+//! naming the bag, a non-zero exit and no panic (`--strict`; without it a
+//! damaged bag is salvaged, see tests/bag_salvage.rs).
 
 use std::path::Path;
 use std::process::Command;
@@ -174,7 +175,12 @@ fn bad_bags_are_refused_with_their_name() {
 
     let truncated = dir.join("truncated.mcap");
     std::fs::write(&truncated, &bytes[..bytes.len() * 2 / 3]).unwrap();
-    let out = spherevo().arg("replay").arg(&truncated).output().unwrap();
+    let out = spherevo()
+        .arg("replay")
+        .arg(&truncated)
+        .arg("--strict")
+        .output()
+        .unwrap();
     refused(&out, "truncated.mcap");
 
     let garbage = dir.join("garbage.mcap");
@@ -199,7 +205,12 @@ fn bad_bags_are_refused_with_their_name() {
     }
     let damaged = dir.join("damaged.mcap");
     std::fs::write(&damaged, corrupt).unwrap();
-    let out = spherevo().arg("replay").arg(&damaged).output().unwrap();
+    let out = spherevo()
+        .arg("replay")
+        .arg(&damaged)
+        .arg("--strict")
+        .output()
+        .unwrap();
     refused(&out, "damaged.mcap");
 
     let missing = dir.join("missing.mcap");
@@ -270,9 +281,22 @@ fn wrong_frame_size_names_bag_and_record() {
     let dir = temp_dir("wrong-size");
     let bag = dir.join("wrong-size.mcap");
     write_wrong_size_bag(&bag);
-    let out = spherevo().arg("replay").arg(&bag).output().unwrap();
+    let out = spherevo()
+        .arg("replay")
+        .arg(&bag)
+        .arg("--strict")
+        .output()
+        .unwrap();
     let stderr = refused(&out, "wrong-size.mcap");
     assert!(stderr.contains("/cam2/image"), "{stderr}");
     assert!(stderr.contains("320"), "{stderr}");
+    // Salvaged: the bad image is skipped and its frame set dropped, named.
+    let out = spherevo().arg("replay").arg(&bag).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("skipped /cam2/image message #1") && stderr.contains("320"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("lacks") || stderr.contains("no image"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -157,7 +157,10 @@ fn read(path: &Path, recovery: Recovery, what: &str) -> usize {
             Err(_) => fatal = true,
         }
     }
-    assert!(ok <= FRAME_SETS, "{what}: {ok} frame sets from a bag of {FRAME_SETS}");
+    assert!(
+        ok <= FRAME_SETS,
+        "{what}: {ok} frame sets from a bag of {FRAME_SETS}"
+    );
     ok
 }
 
@@ -226,7 +229,10 @@ fn mutated_bags_never_panic_hang_or_overallocate() {
         current.store(u64::MAX, Ordering::Relaxed);
         // Salvage reads at least what strict mode reads before its error
         // (minus a set left incomplete by a skipped message).
-        assert!(salvage + 1 >= strict, "{what}: strict {strict}, salvage {salvage}");
+        assert!(
+            salvage + 1 >= strict,
+            "{what}: strict {strict}, salvage {salvage}"
+        );
         // Damage only after the first frame set: salvage reads at least it.
         if first >= intact_head {
             after_head += 1;
@@ -241,7 +247,10 @@ fn mutated_bags_never_panic_hang_or_overallocate() {
         t0.elapsed().as_secs_f64(),
         peak_rss_kib()
     );
-    assert!(after_head * 4 >= cases, "{after_head} of {cases}: the edits miss the data");
+    assert!(
+        after_head * 4 >= cases,
+        "{after_head} of {cases}: the edits miss the data"
+    );
     if let Some(kib) = peak_rss_kib() {
         assert!(kib < 256 << 10, "peak RSS {kib} KiB");
     }

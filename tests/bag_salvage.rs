@@ -18,7 +18,14 @@ use spherevo::track::GrayImage;
 
 fn sim_bag(path: &Path, frames: u32) {
     ok(&spherevo()
-        .args(["sim", "--frames", &frames.to_string(), "--seed", "5", "--out"])
+        .args([
+            "sim",
+            "--frames",
+            &frames.to_string(),
+            "--seed",
+            "5",
+            "--out",
+        ])
         .arg(path)
         .output()
         .unwrap());
@@ -80,7 +87,10 @@ fn truncated_and_flipped_bags_replay_what_is_intact() {
         stderr.contains("cut.mcap") && stderr.contains("salvaging") && stderr.contains("byte"),
         "{stderr}"
     );
-    assert!(stderr.contains(&format!("recovered {frames} frame sets")), "{stderr}");
+    assert!(
+        stderr.contains(&format!("recovered {frames} frame sets")),
+        "{stderr}"
+    );
     let strict = spherevo()
         .arg("replay")
         .arg(&cut)
@@ -195,7 +205,12 @@ fn a_writer_that_never_finished_leaves_every_written_set_readable() {
     for end in (sizes[0] as usize..bytes.len()).step_by(41) {
         std::fs::write(&cut, &bytes[..end]).unwrap();
         let whole = chunk_ends.iter().filter(|&&e| e <= end).count() as u64;
-        assert_eq!(salvaged_sets(&cut), (whole, 0), "cut at {end} of {}", bytes.len());
+        assert_eq!(
+            salvaged_sets(&cut),
+            (whole, 0),
+            "cut at {end} of {}",
+            bytes.len()
+        );
     }
     // Cut inside the rig attachment or the channels: refused, naming why.
     std::fs::write(&cut, &bytes[..sizes[0] as usize - 5]).unwrap();

@@ -297,6 +297,9 @@ fn wrong_frame_size_names_bag_and_record() {
         stderr.contains("skipped /cam2/image message #1") && stderr.contains("320"),
         "{stderr}"
     );
-    assert!(stderr.contains("lacks") || stderr.contains("no image"), "{stderr}");
+    assert!(
+        stderr.contains("lacks") || stderr.contains("no image"),
+        "{stderr}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

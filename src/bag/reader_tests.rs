@@ -304,7 +304,7 @@ fn corrupted_summary_and_chunk_are_reported() {
     // Garbage in the middle of the first chunk's compressed records: the
     // bag opens (its summary is intact), reading reports the chunk.
     let chunk = BagReader::open(bag.path()).unwrap().chunks[0].clone();
-    let mid = (chunk.chunk_start_offset + chunk.chunk_length / 2) as usize;
+    let mid = (chunk.index.chunk_start_offset + chunk.index.chunk_length / 2) as usize;
     let mut b = bytes.clone();
     b[mid..mid + 16].copy_from_slice(&garbage(16, 3));
     std::fs::write(bad.path(), &b).unwrap();
@@ -313,7 +313,7 @@ fn corrupted_summary_and_chunk_are_reported() {
     match last {
         Err(BagError::Corrupt { detail, .. }) => {
             assert!(
-                detail.contains(&format!("chunk at byte {}", chunk.chunk_start_offset)),
+                detail.contains(&format!("chunk at byte {}", chunk.index.chunk_start_offset)),
                 "{detail}"
             )
         }

@@ -116,7 +116,12 @@ pub(super) fn scan(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<Scan, Ba
     loop {
         let at = c.pos;
         if c.left() == 0 {
-            stop(&mut out, at, "the file ends after a complete record".into(), false);
+            stop(
+                &mut out,
+                at,
+                "the file ends after a complete record".into(),
+                false,
+            );
             break;
         }
         if c.left() < 9 {
@@ -143,9 +148,15 @@ pub(super) fn scan(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<Scan, Ba
             );
             break;
         }
-        let invalid = |why: &str| format!("invalid record at byte {at} (opcode {opcode:#04x}): {why}");
+        let invalid =
+            |why: &str| format!("invalid record at byte {at} (opcode {opcode:#04x}): {why}");
         if at == MAGIC_LEN && opcode != op::HEADER {
-            stop(&mut out, at, invalid("the first record is not a header"), false);
+            stop(
+                &mut out,
+                at,
+                invalid("the first record is not a header"),
+                false,
+            );
             break;
         }
         match opcode {
@@ -175,7 +186,12 @@ pub(super) fn scan(ctx: &Ctx, file: &mut File, file_len: u64) -> Result<Scan, Ba
             }
             op::SCHEMA | op::CHANNEL => {
                 if len > MAX_SMALL_RECORD {
-                    stop(&mut out, at, invalid("larger than a schema or channel can be"), false);
+                    stop(
+                        &mut out,
+                        at,
+                        invalid("larger than a schema or channel can be"),
+                        false,
+                    );
                     break;
                 }
                 let body = c.read(ctx, len)?;

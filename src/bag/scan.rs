@@ -321,7 +321,7 @@ pub(super) fn indexed_log_times(
         let channel = u16::from_le_bytes([b[pos + 9], b[pos + 10]]);
         let array_len = u32_at(&b, pos + 11) as usize;
         let array_start = pos + 15;
-        if array_start.checked_add(array_len)? > body_end || array_len % 16 != 0 {
+        if array_start.checked_add(array_len)? > body_end || !array_len.is_multiple_of(16) {
             return None;
         }
         if wanted(channel) {

@@ -91,6 +91,23 @@ fn truncated_and_flipped_bags_replay_what_is_intact() {
         stderr.contains(&format!("recovered {frames} frame sets")),
         "{stderr}"
     );
+    // feed preloads the same frame sets (then fails on the missing device).
+    let devices = "/nonexistent/v0,/nonexistent/v1,/nonexistent/v2";
+    let feed = spherevo()
+        .arg("feed")
+        .arg(&cut)
+        .args(["--devices", devices])
+        .output()
+        .unwrap();
+    let feed_err = refused(&feed, "/nonexistent/v0");
+    assert!(feed_err.contains("salvaging"), "{feed_err}");
+    let feed = spherevo()
+        .arg("feed")
+        .arg(&cut)
+        .args(["--devices", devices, "--strict"])
+        .output()
+        .unwrap();
+    refused(&feed, "truncated: no MCAP footer");
     let strict = spherevo()
         .arg("replay")
         .arg(&cut)
@@ -105,7 +122,8 @@ fn truncated_and_flipped_bags_replay_what_is_intact() {
     flipped[at + len / 2] ^= 0x5A;
     let bad = dir.join("flipped.mcap");
     std::fs::write(&bad, &flipped).unwrap();
-    let (j, _, stderr) = replay_json(&bad);
+    let (j, stdout, stderr) = replay_json(&bad);
+    assert!(stdout.contains("skipped frame sets (damaged bag): 1"), "{stdout}");
     assert_eq!(j["frames"], FRAMES - 1, "{j}");
     assert_eq!(j["skipped_frames"], 1, "{j}");
     assert!(

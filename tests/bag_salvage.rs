@@ -123,7 +123,10 @@ fn truncated_and_flipped_bags_replay_what_is_intact() {
     let bad = dir.join("flipped.mcap");
     std::fs::write(&bad, &flipped).unwrap();
     let (j, stdout, stderr) = replay_json(&bad);
-    assert!(stdout.contains("skipped frame sets (damaged bag): 1"), "{stdout}");
+    assert!(
+        stdout.contains("skipped frame sets (damaged bag): 1"),
+        "{stdout}"
+    );
     assert_eq!(j["frames"], FRAMES - 1, "{j}");
     assert_eq!(j["skipped_frames"], 1, "{j}");
     assert!(

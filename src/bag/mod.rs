@@ -44,14 +44,17 @@
 //! The CRC-32 below is hand-written (20 lines) because the summary and
 //! attachment checks need one and the crate's dependency list is fixed.
 
+mod decode;
 mod error;
 pub mod proto;
 mod reader;
 mod scan;
+mod stream;
 mod writer;
 
 pub use error::BagError;
-pub use reader::{BagReader, FrameSetRecord, FrameSets, Recovery, SalvageNote};
+pub use reader::{BagReader, FrameSetRecord, Recovery, SalvageNote};
+pub use stream::FrameSets;
 pub use writer::BagWriter;
 
 /// Topic of camera `i`'s images.

@@ -2,9 +2,12 @@
 //! one defect each, and corruption anywhere.
 
 use super::*;
-use crate::bag::BagWriter;
+use crate::bag::proto::{PoseInFrame, RawImage};
+use crate::bag::{BagWriter, MONO8, WORLD_FRAME};
 use crate::config::CameraConfig;
 use crate::track::image::ImageView;
+use nalgebra::Vector3;
+use prost::Message as _;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 static COUNTER: AtomicUsize = AtomicUsize::new(0);

@@ -266,3 +266,40 @@ fn a_sim_killed_with_sigkill_leaves_a_bag_that_replays() {
     assert!(stderr.contains("salvaging"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_damaged_summary_falls_back_to_the_linear_scan() {
+    let dir = temp_dir("bag-summary");
+    let path = dir.join("summary.mcap");
+    let rig = tiny_rig();
+    let mut w = BagWriter::create(&path, &rig).unwrap();
+    for n in 0..5u64 {
+        let img = GrayImage::from_fn(32, 24, |x, y| (x + y * 5 + n as usize) as u8);
+        let views = [img.view(), img.view(), img.view()];
+        w.write_frame_set(1_000 + n * 33_333_333, &views, None)
+            .unwrap();
+    }
+    w.finish().unwrap();
+    let mut bytes = std::fs::read(&path).unwrap();
+    // The summary section starts at the offset the footer gives (footer:
+    // opcode, length, summary_start, ... then the 8-byte end magic).
+    let footer = bytes.len() - 8 - 29;
+    let summary_start =
+        u64::from_le_bytes(bytes[footer + 9..footer + 17].try_into().unwrap()) as usize;
+    bytes[summary_start + 20] ^= 0xFF;
+    std::fs::write(&path, &bytes).unwrap();
+    match BagReader::open(&path) {
+        Err(BagError::Corrupt { detail, .. }) => assert!(detail.contains("CRC"), "{detail}"),
+        other => panic!("strict open of a bag with a damaged summary: {other:?}"),
+    }
+    let reader = BagReader::open_with(&path, Recovery::Salvage).unwrap();
+    let note = reader.salvage_note().expect("salvaged").clone();
+    assert!(
+        note.reason.contains("summary section CRC mismatch"),
+        "{note}"
+    );
+    assert!(note.stop.contains("end of the data section"), "{note}");
+    assert_eq!(reader.frame_set_count(), 5);
+    assert_eq!(salvaged_sets(&path), (5, 0));
+    std::fs::remove_dir_all(&dir).ok();
+}

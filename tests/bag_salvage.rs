@@ -148,6 +148,16 @@ fn truncated_and_flipped_bags_replay_what_is_intact() {
     let (j, _, _) = replay_json(&both);
     assert_eq!(j["skipped_frames"], 1, "{j}");
     assert_eq!(j["frames"].as_u64().unwrap(), frames - 1, "{j}");
+    // The first frame set's chunk lost too: it declared the ground truth's
+    // channel, which the scan then finds in the next intact chunk.
+    let (at1, len1) = chunks[1];
+    let mut flipped2 = flipped[..bytes.len() * 7 / 10].to_vec();
+    flipped2[at1 + len1 / 2] ^= 0x5A;
+    std::fs::write(&both, &flipped2).unwrap();
+    let (j, _, _) = replay_json(&both);
+    assert_eq!(j["skipped_frames"], 2, "{j}");
+    assert_eq!(j["frames"].as_u64().unwrap(), frames - 2, "{j}");
+    assert!(j["ate_rmse_m"].as_f64().is_some(), "{j}");
 
     // calibrate and feed take the flag too.
     let strict = spherevo()

@@ -233,8 +233,8 @@ impl BagReader {
         let mut chunks = found.chunks;
         chunks.sort_by_key(|c| (c.index.message_start_time, c.index.chunk_start_offset));
         // Schemas and channels: top-level records, then those in the chunks
-        // (where the `mcap` writer puts them) up to the first chunk with
-        // messages, further only while a camera's channel is still missing.
+        // (where the `mcap` writer puts them) up to the first intact chunk
+        // with messages, further only while a camera's channel is missing.
         let mut schemas: Vec<mcap::Schema<'static>> = found.schemas;
         let mut channels: Vec<mcap::records::Channel> = found.channels;
         let mut by_file_order: Vec<&ChunkEntry> = chunks.iter().collect();
@@ -277,7 +277,9 @@ impl BagReader {
                     }
                 }
             }
-            if saw_message && has_all_cameras(&channels) {
+            // A damaged chunk may have held the ground truth's channel
+            // (declared with the first pose): go on to an intact one.
+            if read.is_ok() && saw_message && has_all_cameras(&channels) {
                 break;
             }
         }

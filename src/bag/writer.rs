@@ -18,7 +18,8 @@
 //! still describes itself and loses at most one frame set:
 //! - the start of the file holds the header, the `rig.toml` attachment and a
 //!   small chunk with the schemas and image channels (finished at
-//!   [`create`](BagWriter::create));
+//!   [`create`](BagWriter::create)), and the ground-truth channel of a
+//!   simulated bag ([`create_with_ground_truth`](BagWriter::create_with_ground_truth));
 //! - every frame set is its own chunk: [`write_frame_set`](BagWriter::write_frame_set)
 //!   finishes the chunk, flushes the buffer and `fdatasync`s the file
 //!   ([`File::sync_data`]) before it returns, so what it acknowledged is on
@@ -70,8 +71,20 @@ pub struct BagWriter {
 
 impl BagWriter {
     /// Creates (truncates) `path`, attaches the rig as `rig.toml` and declares
-    /// the image channels `/cam{i}/image` of its cameras.
+    /// the image channels `/cam{i}/image` of its cameras (the ground-truth
+    /// channel is declared with the first pose, so recorded bags carry none).
     pub fn create(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
+        Self::create_with(path, rig, false)
+    }
+
+    /// As [`create`](Self::create), for a bag that will carry ground truth
+    /// (simulated): its channel is declared at the start with the image
+    /// channels, so a cut-off bag whose first frame set is lost still has it.
+    pub fn create_with_ground_truth(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
+        Self::create_with(path, rig, true)
+    }
+
+    fn create_with(path: &Path, rig: &RigConfig, ground_truth: bool) -> Result<Self, BagError> {
         let path_buf = path.to_path_buf();
         // The attachment must parse back, or the bag would not open.
         let rig_toml = rig.to_toml_string();
@@ -149,6 +162,9 @@ impl BagWriter {
         };
         // The schemas and channels go into a chunk of their own, so that the
         // start of a cut-off bag describes it.
+        if ground_truth {
+            writer.ground_truth_channel()?;
+        }
         writer.sync_chunk(None)?;
         Ok(writer)
     }
@@ -283,35 +299,43 @@ impl BagWriter {
         Ok(())
     }
 
+    /// The ground-truth channel, declared (with its schema) on first use.
+    fn ground_truth_channel(&mut self) -> Result<u16, BagError> {
+        if let Some(id) = self.ground_truth_channel {
+            return Ok(id);
+        }
+        let mcap_err = |what: &str| {
+            let path = self.path.clone();
+            let what = what.to_string();
+            move |source| BagError::Mcap { path, what, source }
+        };
+        let schema_id = self
+            .mcap
+            .add_schema(
+                proto::POSE_IN_FRAME_SCHEMA,
+                PROTOBUF,
+                &proto::pose_in_frame_descriptor_set(),
+            )
+            .map_err(mcap_err("cannot write the PoseInFrame schema"))?;
+        let id = self
+            .mcap
+            .add_channel(schema_id, GROUND_TRUTH_TOPIC, PROTOBUF, &BTreeMap::new())
+            .map_err(mcap_err("cannot write the ground-truth channel"))?;
+        self.ground_truth_channel = Some(id);
+        Ok(id)
+    }
+
     fn write_ground_truth(
         &mut self,
         timestamp_ns: u64,
         sequence: u32,
         t_world_rig: &Isometry3<f64>,
     ) -> Result<(), BagError> {
+        let channel_id = self.ground_truth_channel()?;
         let mcap_err = |what: &str| {
             let path = self.path.clone();
             let what = what.to_string();
             move |source| BagError::Mcap { path, what, source }
-        };
-        let channel_id = match self.ground_truth_channel {
-            Some(id) => id,
-            None => {
-                let schema_id = self
-                    .mcap
-                    .add_schema(
-                        proto::POSE_IN_FRAME_SCHEMA,
-                        PROTOBUF,
-                        &proto::pose_in_frame_descriptor_set(),
-                    )
-                    .map_err(mcap_err("cannot write the PoseInFrame schema"))?;
-                let id = self
-                    .mcap
-                    .add_channel(schema_id, GROUND_TRUTH_TOPIC, PROTOBUF, &BTreeMap::new())
-                    .map_err(mcap_err("cannot write the ground-truth channel"))?;
-                self.ground_truth_channel = Some(id);
-                id
-            }
         };
         let p = &t_world_rig.translation.vector;
         let q = t_world_rig.rotation.quaternion();

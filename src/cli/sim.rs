@@ -124,7 +124,9 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
 
     let is_bag = args.out.extension().is_some_and(|e| e == "mcap");
     let mut out = if is_bag {
-        Output::Bag(Box::new(BagWriter::create(&args.out, &rig_cfg)?))
+        Output::Bag(Box::new(BagWriter::create_with_ground_truth(
+            &args.out, &rig_cfg,
+        )?))
     } else {
         std::fs::create_dir_all(&args.out).map_err(|e| io_err(&args.out, "cannot create", e))?;
         for i in 0..rig.cameras.len() {

@@ -112,7 +112,7 @@ echo "HIL-SCENARIO record-killed"
 feed "$OUT/feed-killed.log" --loop --duration 60
 event record-start
 # timeout delivers the SIGKILL itself: nothing of the recorder runs after it.
-timeout -s KILL "${HIL_KILL_AFTER_S:-10}" spherevo record --config "$CFG" \
+timeout -s KILL 10 spherevo record --config "$CFG" \
     --out /tmp/killed.mcap --duration 50 --json >"$OUT/record-killed.log" 2>&1
 echo "HIL: killed record status $?" | tee "$OUT/record-killed.status"
 event record-sigkill

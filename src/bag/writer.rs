@@ -10,6 +10,20 @@
 //! [`finish`](BagWriter::finish) writes the summary (indexes, statistics) and
 //! syncs the file; a bag dropped without `finish` still gets its summary from
 //! the `mcap` writer's `Drop`, but I/O errors are then lost.
+//!
+//! # Crash safety
+//! A recorder can die without `finish` (SIGKILL, power cut): the file then
+//! has no footer and no summary, and the reader salvages it by scanning its
+//! records from the start (see the reader's module doc). So that such a file
+//! still describes itself and loses at most one frame set:
+//! - the start of the file holds the header, the `rig.toml` attachment and a
+//!   small chunk with the schemas and image channels (finished at
+//!   [`create`](BagWriter::create)), and the ground-truth channel of a
+//!   simulated bag ([`create_with_ground_truth`](BagWriter::create_with_ground_truth));
+//! - every frame set is its own chunk: [`write_frame_set`](BagWriter::write_frame_set)
+//!   finishes the chunk, flushes the buffer and `fdatasync`s the file
+//!   ([`File::sync_data`]) before it returns, so what it acknowledged is on
+//!   disk.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -26,8 +40,10 @@ use super::{
 use crate::config::RigConfig;
 use crate::track::image::ImageView;
 
-/// Target uncompressed chunk size: one frame set of three 640x480 images
-/// (0.9 MB) fits in a chunk, and a reader holds only a few MB at a time.
+/// Upper bound on the uncompressed chunk size: every frame set is its own
+/// chunk anyway (see "Crash safety"); a set larger than this (three 8-bit
+/// images above 1.4 Mpixel each) is split into several chunks, so a reader
+/// holds only a few MB at a time.
 const CHUNK_SIZE: u64 = 4 << 20;
 
 struct CameraChannel {
@@ -41,6 +57,9 @@ struct CameraChannel {
 pub struct BagWriter {
     path: PathBuf,
     mcap: mcap::Writer<BufWriter<File>>,
+    /// A second handle on the bag's file, to sync it after each chunk (the
+    /// first one is inside the `mcap` writer).
+    sync_handle: File,
     cameras: Vec<CameraChannel>,
     ground_truth_channel: Option<u16>,
     last_timestamp_ns: Option<u64>,
@@ -52,8 +71,20 @@ pub struct BagWriter {
 
 impl BagWriter {
     /// Creates (truncates) `path`, attaches the rig as `rig.toml` and declares
-    /// the image channels `/cam{i}/image` of its cameras.
+    /// the image channels `/cam{i}/image` of its cameras (the ground-truth
+    /// channel is declared with the first pose, so recorded bags carry none).
     pub fn create(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
+        Self::create_with(path, rig, false)
+    }
+
+    /// As [`create`](Self::create), for a bag that will carry ground truth
+    /// (simulated): its channel is declared at the start with the image
+    /// channels, so a cut-off bag whose first frame set is lost still has it.
+    pub fn create_with_ground_truth(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
+        Self::create_with(path, rig, true)
+    }
+
+    fn create_with(path: &Path, rig: &RigConfig, ground_truth: bool) -> Result<Self, BagError> {
         let path_buf = path.to_path_buf();
         // The attachment must parse back, or the bag would not open.
         let rig_toml = rig.to_toml_string();
@@ -66,6 +97,11 @@ impl BagWriter {
         let file = File::create(path).map_err(|source| BagError::Io {
             path: path_buf.clone(),
             what: "cannot create the bag".into(),
+            source,
+        })?;
+        let sync_handle = file.try_clone().map_err(|source| BagError::Io {
+            path: path_buf.clone(),
+            what: "cannot duplicate the bag's file handle".into(),
             source,
         })?;
         let mcap_err = |what: &str| {
@@ -110,9 +146,10 @@ impl BagWriter {
                 channel_id,
             });
         }
-        Ok(Self {
+        let mut writer = Self {
             path: path_buf,
             mcap,
+            sync_handle,
             cameras,
             ground_truth_channel: None,
             last_timestamp_ns: None,
@@ -122,6 +159,32 @@ impl BagWriter {
                 ..Default::default()
             },
             encoded: Vec::new(),
+        };
+        // The schemas and channels go into a chunk of their own, so that the
+        // start of a cut-off bag describes it.
+        if ground_truth {
+            writer.ground_truth_channel()?;
+        }
+        writer.sync_chunk(None)?;
+        Ok(writer)
+    }
+
+    /// Finishes the open chunk (the frame set at `timestamp_ns`, or the
+    /// schemas and channels), flushes it and syncs the file's data.
+    fn sync_chunk(&mut self, timestamp_ns: Option<u64>) -> Result<(), BagError> {
+        let what = |verb: &str| match timestamp_ns {
+            Some(t) => format!("cannot {verb} the chunk of the frame set at {t} ns"),
+            None => format!("cannot {verb} the chunk of the schemas and channels"),
+        };
+        self.mcap.flush().map_err(|source| BagError::Mcap {
+            path: self.path.clone(),
+            what: what("write"),
+            source,
+        })?;
+        self.sync_handle.sync_data().map_err(|source| BagError::Io {
+            path: self.path.clone(),
+            what: what("sync"),
+            source,
         })
     }
 
@@ -184,7 +247,7 @@ impl BagWriter {
         }
         self.last_timestamp_ns = Some(timestamp_ns);
         self.frame_sets += 1;
-        Ok(())
+        self.sync_chunk(Some(timestamp_ns))
     }
 
     fn check_frame_set(
@@ -236,35 +299,43 @@ impl BagWriter {
         Ok(())
     }
 
+    /// The ground-truth channel, declared (with its schema) on first use.
+    fn ground_truth_channel(&mut self) -> Result<u16, BagError> {
+        if let Some(id) = self.ground_truth_channel {
+            return Ok(id);
+        }
+        let mcap_err = |what: &str| {
+            let path = self.path.clone();
+            let what = what.to_string();
+            move |source| BagError::Mcap { path, what, source }
+        };
+        let schema_id = self
+            .mcap
+            .add_schema(
+                proto::POSE_IN_FRAME_SCHEMA,
+                PROTOBUF,
+                &proto::pose_in_frame_descriptor_set(),
+            )
+            .map_err(mcap_err("cannot write the PoseInFrame schema"))?;
+        let id = self
+            .mcap
+            .add_channel(schema_id, GROUND_TRUTH_TOPIC, PROTOBUF, &BTreeMap::new())
+            .map_err(mcap_err("cannot write the ground-truth channel"))?;
+        self.ground_truth_channel = Some(id);
+        Ok(id)
+    }
+
     fn write_ground_truth(
         &mut self,
         timestamp_ns: u64,
         sequence: u32,
         t_world_rig: &Isometry3<f64>,
     ) -> Result<(), BagError> {
+        let channel_id = self.ground_truth_channel()?;
         let mcap_err = |what: &str| {
             let path = self.path.clone();
             let what = what.to_string();
             move |source| BagError::Mcap { path, what, source }
-        };
-        let channel_id = match self.ground_truth_channel {
-            Some(id) => id,
-            None => {
-                let schema_id = self
-                    .mcap
-                    .add_schema(
-                        proto::POSE_IN_FRAME_SCHEMA,
-                        PROTOBUF,
-                        &proto::pose_in_frame_descriptor_set(),
-                    )
-                    .map_err(mcap_err("cannot write the PoseInFrame schema"))?;
-                let id = self
-                    .mcap
-                    .add_channel(schema_id, GROUND_TRUTH_TOPIC, PROTOBUF, &BTreeMap::new())
-                    .map_err(mcap_err("cannot write the ground-truth channel"))?;
-                self.ground_truth_channel = Some(id);
-                id
-            }
         };
         let p = &t_world_rig.translation.vector;
         let q = t_world_rig.rotation.quaternion();

@@ -279,5 +279,17 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
         )),
         None => s.push_str("accuracy: no ground truth in the source\n"),
     }
+    if r.path_length_m.is_some() {
+        s.push_str(&format!(
+            "metric accuracy (rigid 6-DoF alignment, no scale): ATE {} % of the path; \
+             scale error {} % (median over 10-s segments)\n",
+            opt(r.ate_se3_percent, 3),
+            opt(r.scale_error_percent, 2)
+        ));
+    }
+    s.push_str(&format!(
+        "flagged frame sets (scale unobserved or degraded): {} of {}\n",
+        r.flagged_frames, r.published
+    ));
     s
 }

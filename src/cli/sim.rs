@@ -5,7 +5,17 @@
 //!
 //! With the defaults (`--seed S`, 300 frames at 30 fps, the built-in rig,
 //! procedural textures) the frames are exactly those `replay` renders for
-//! its built-in flight of the same seed. Frames are rendered and written one
+//! its built-in flight of the same seed.
+//!
+//! `--trajectory` picks the flight: `builtin` (the smooth loop of
+//! [`crate::sim::flight`]), `aggressive` ([`crate::sim::aggressive`]:
+//! hover, 1 g dashes, yaw bursts, vibration) or a TUM file of a recorded
+//! flight ([`crate::sim::trajectory`]: resampled to `--fps`, mapped from z
+//! up to the hallway, `--mount` = `R_body_rig`, `--trajectory-scale` on the
+//! positions, centred in the hallway). A flight that brings the rig closer
+//! than [`WALL_CLEARANCE_M`](crate::sim::trajectory::WALL_CLEARANCE_M) to a wall is refused with the time and the
+//! position; without `--frames` the aggressive and recorded flights render
+//! whole. Frames are rendered and written one
 //! frame set at a time, so a 3000-frame flight needs no more memory than a
 //! short one.
 
@@ -21,8 +31,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::bag::BagWriter;
 use crate::config::{Rig, RigConfig};
 use crate::pipeline::TumWriter;
+use crate::sim::aggressive::Aggressive;
 use crate::sim::flight::Flight;
 use crate::sim::hallway::Hallway;
+use crate::sim::trajectory::{
+    check_clearance, frames_of, parse_mount, Placement, Recorded, Trajectory,
+};
 use crate::sim::render::{RenderOptions, Renderer, Scene, BUILTIN_FPS, BUILTIN_FRAMES};
 use crate::sim::texture::{write_png_mono8, Texture};
 use crate::track::ImageView;
@@ -34,9 +48,10 @@ pub struct SimArgs {
     /// Output: `*.mcap` for a bag, anything else for a folder of PNGs.
     #[arg(long)]
     pub out: PathBuf,
-    /// Frame sets to render (the built-in flight loops every 21-24 s).
-    #[arg(long, default_value_t = BUILTIN_FRAMES as u64)]
-    pub frames: u64,
+    /// Frame sets to render (default: 300 of the built-in flight, which
+    /// loops every 21-24 s; the whole aggressive or recorded flight).
+    #[arg(long)]
+    pub frames: Option<u64>,
     /// Frame sets per second.
     #[arg(long, default_value_t = BUILTIN_FPS)]
     pub fps: f64,
@@ -55,9 +70,20 @@ pub struct SimArgs {
     #[arg(long, default_value_t = RenderOptions::default().noise_sigma)]
     pub noise_px: f64,
     /// Flight path: `builtin` (a smooth closed loop through the hallway,
-    /// translating and rotating on all axes at small-UAV speeds).
+    /// translating and rotating on all axes at small-UAV speeds),
+    /// `aggressive` (60 s: take-off hover, 1 g dashes and stops, yaw bursts
+    /// of 200-300 deg/s, vibration), or a TUM file `t x y z qx qy qz qw` of a
+    /// recorded flight (world z up, any rate).
     #[arg(long, default_value = "builtin")]
     pub trajectory: String,
+    /// Rig in the recorded body's frame, `R_body_rig` as `qw,qx,qy,qz`
+    /// (recorded trajectories; default identity).
+    #[arg(long, value_name = "QW,QX,QY,QZ", allow_hyphen_values = true)]
+    pub mount: Option<String>,
+    /// Factor on a recorded trajectory's positions (not its timing or
+    /// rotations), to fit a large flight into the hallway.
+    #[arg(long, default_value_t = 1.0)]
+    pub trajectory_scale: f64,
     /// Sub-frames averaged for motion blur over the exposure (1 = none, <= 16).
     #[arg(long, default_value_t = 1)]
     pub blur: u32,
@@ -77,7 +103,7 @@ fn io_err(path: &Path, what: &str, e: impl std::fmt::Display) -> CliError {
 }
 
 pub fn run(args: &SimArgs) -> Result<u64, CliError> {
-    if args.frames == 0 {
+    if args.frames == Some(0) {
         return Err("--frames must be at least 1".into());
     }
     if !(args.fps.is_finite() && args.fps > 0.0) {
@@ -93,18 +119,13 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
     if !(1..=16).contains(&args.blur) {
         return Err(format!("--blur {}: expected 1..=16 sub-frames", args.blur).into());
     }
-    let flight = match args.trajectory.as_str() {
-        "builtin" => Flight::builtin(args.seed),
-        other => {
-            return Err(format!("--trajectory {other}: unknown (expected `builtin`)").into());
-        }
-    };
     let rig_cfg = match &args.rig {
         Some(p) => RigConfig::load(p)?,
         None => RigConfig::builtin_uav(),
     };
     let rig = Rig::from_cameras(&rig_cfg.cameras);
     let hallway = Hallway::default();
+    let (flight, frames) = flight(args, &rig, &hallway)?;
     let scene = if args.texture.is_empty() {
         Scene::procedural(&hallway, args.seed)
     } else {
@@ -143,13 +164,13 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
     };
 
     let t0 = Instant::now();
-    let bar = ProgressBar::new(args.frames);
+    let bar = ProgressBar::new(frames);
     if let Ok(style) = ProgressStyle::with_template("sim [{bar:40}] {pos}/{len} eta {eta}") {
         bar.set_style(style.progress_chars("=> "));
     }
     let mut buffers = renderer.new_buffers();
-    for n in 0..args.frames {
-        let (t_s, t_world_rig) = renderer.render_frame_set(&flight, n, args.fps, &mut buffers);
+    for n in 0..frames {
+        let (t_s, t_world_rig) = renderer.render_frame_set(&*flight, n, args.fps, &mut buffers);
         let timestamp_ns = (t_s * 1e9).round() as u64;
         match &mut out {
             Output::Bag(w) => {
@@ -188,10 +209,74 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
     }
     println!(
         "rendered {} frame sets of {} cameras to {} in {:.1} s",
-        args.frames,
+        frames,
         rig.cameras.len(),
         args.out.display(),
         t0.elapsed().as_secs_f64()
     );
-    Ok(args.frames)
+    Ok(frames)
+}
+
+/// The flight of `--trajectory` and the frame sets to render, checked
+/// against the hallway's clearance.
+fn flight(
+    args: &SimArgs,
+    rig: &Rig,
+    hallway: &Hallway,
+) -> Result<(Box<dyn Trajectory>, u64), CliError> {
+    let recorded_only = args.mount.is_some() || args.trajectory_scale != 1.0;
+    let (flight, recorded): (Box<dyn Trajectory>, Option<Recorded>) =
+        match args.trajectory.as_str() {
+            "builtin" | "aggressive" if recorded_only => {
+                return Err(format!(
+                    "--mount and --trajectory-scale apply to a recorded trajectory (a TUM file), \
+                     not to `{}`",
+                    args.trajectory
+                )
+                .into());
+            }
+            "builtin" => (Box::new(Flight::builtin(args.seed)), None),
+            "aggressive" => (Box::new(Aggressive::new(args.seed)), None),
+            file => {
+                let placement = Placement {
+                    r_body_rig: match &args.mount {
+                        Some(m) => parse_mount(m)?,
+                        None => Placement::default().r_body_rig,
+                    },
+                    scale: args.trajectory_scale,
+                };
+                let r = Recorded::from_tum(Path::new(file), &placement)?;
+                (Box::new(r.clone()), Some(r))
+            }
+        };
+    let whole = flight.duration_s().map(|d| frames_of(d, args.fps));
+    let frames = match (args.frames, whole) {
+        (Some(n), Some(w)) if n > w && recorded.is_some() => {
+            return Err(format!(
+                "--frames {n}: {} lasts {:.3} s, {w} frame sets at {} fps",
+                args.trajectory,
+                flight.duration_s().unwrap_or(0.0),
+                args.fps
+            )
+            .into());
+        }
+        (Some(n), _) => n,
+        (None, Some(w)) => w,
+        (None, None) => BUILTIN_FRAMES as u64,
+    };
+    let offset_s = recorded.as_ref().map_or(0.0, |r| r.start_s());
+    check_clearance(
+        &*flight,
+        rig,
+        &hallway.half_extents(),
+        frames,
+        args.fps,
+        offset_s,
+        recorded.as_ref(),
+    )
+    .map_err(|e| match &recorded {
+        Some(_) => format!("{}: {e}", args.trajectory),
+        None => format!("--trajectory {}: {e}", args.trajectory),
+    })?;
+    Ok((flight, frames))
 }

@@ -11,6 +11,23 @@
 //! `t = mu_y - s R mu_x`. ATE is the RMS of the aligned residuals;
 //! `ate_percent = 100 ATE / path length` (ground-truth path length).
 //!
+//! # Metric ATE ([`ate_se3`])
+//! The same with a rigid 6-DoF alignment (no scale: Kabsch, the Umeyama
+//! solution with `s = 1`, `t = mu_y - R mu_x`): the error of a trajectory
+//! whose positions are meant to be metres. A wrong scale shows here and not
+//! in the 7-DoF ATE.
+//!
+//! # Scale error ([`scale_error_percent`])
+//! The matched poses are cut into [`SCALE_SEGMENT_S`]-second segments by
+//! timestamp (from the first one); each step between consecutive poses
+//! belongs to the segment of its first pose. Per segment, the ratio of the
+//! estimated path length (positions as published, no alignment: a length
+//! does not depend on a rotation or a shift) to the true one; the figure is
+//! the median over segments of `|ratio - 1| * 100`. A trailing segment
+//! shorter than half a segment is left out unless it is the only one, and
+//! so is a segment whose true path is under [`SCALE_MIN_PATH_M`] (a hover:
+//! its ratio means nothing).
+//!
 //! # RPE rotation ([`rpe_rot_deg_per_m`])
 //! For every frame `i`, the first later frame `j` at least `delta_m` metres
 //! further along the ground-truth path: the angle of
@@ -52,6 +69,18 @@ impl Similarity {
 /// with fewer than 3 pairs, different lengths, non-finite input or all `x`
 /// at one point.
 pub fn umeyama(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Similarity> {
+    fit(x, y, true)
+}
+
+/// The least-squares rigid motion (Kabsch: rotation and translation, scale
+/// 1) mapping `x[i]` onto `y[i]`; `None` with fewer than 3 pairs, different
+/// lengths or non-finite input. With all `x` at one point the rotation is
+/// the identity (any rotation fits equally well).
+pub fn rigid_alignment(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Similarity> {
+    fit(x, y, false)
+}
+
+fn fit(x: &[Vector3<f64>], y: &[Vector3<f64>], scaled: bool) -> Option<Similarity> {
     let n = x.len();
     if n < 3 || y.len() != n {
         return None;
@@ -72,7 +101,14 @@ pub fn umeyama(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Similarity> {
     s_xy /= nf;
     var_x /= nf;
     if !(var_x > 1e-300) {
-        return None;
+        if scaled {
+            return None;
+        }
+        return Some(Similarity {
+            scale: 1.0,
+            rotation: Rotation3::identity(),
+            translation: mu_y - mu_x,
+        });
     }
     let svd = s_xy.svd(true, true);
     let (u, v_t) = (svd.u?, svd.v_t?);
@@ -84,7 +120,11 @@ pub fn umeyama(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Similarity> {
     };
     let w = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, sign));
     let r = u * w * v_t;
-    let scale = (d[0] + d[1] + sign * d[2]) / var_x;
+    let scale = if scaled {
+        (d[0] + d[1] + sign * d[2]) / var_x
+    } else {
+        1.0
+    };
     let rotation = Rotation3::from_matrix_unchecked(r);
     let translation = mu_y - rotation * mu_x * scale;
     (scale.is_finite() && translation.iter().all(|v| v.is_finite())).then_some(Similarity {
@@ -130,6 +170,79 @@ pub fn ate(est: &[Isometry3<f64>], gt: &[Isometry3<f64>]) -> Option<Ate> {
         rmse_m,
         scale: alignment.scale,
         alignment,
+    })
+}
+
+/// RMS position error of `est` against `gt` (same length, same order)
+/// after the rigid 6-DoF alignment ([`rigid_alignment`]), metres.
+pub fn ate_se3(est: &[Isometry3<f64>], gt: &[Isometry3<f64>]) -> Option<f64> {
+    if est.len() != gt.len() || est.is_empty() {
+        return None;
+    }
+    let x: Vec<Vector3<f64>> = est.iter().map(|p| p.translation.vector).collect();
+    let y: Vec<Vector3<f64>> = gt.iter().map(|p| p.translation.vector).collect();
+    let a = rigid_alignment(&x, &y)?;
+    let sq: f64 = x
+        .iter()
+        .zip(&y)
+        .map(|(p, q)| (q - a.apply(p)).norm_squared())
+        .sum();
+    let rmse = (sq / x.len() as f64).sqrt();
+    rmse.is_finite().then_some(rmse)
+}
+
+/// Length of the segments of [`scale_error_percent`], seconds.
+pub const SCALE_SEGMENT_S: f64 = 10.0;
+/// Least true path length of a segment [`scale_error_percent`] uses, metres.
+pub const SCALE_MIN_PATH_M: f64 = 0.1;
+
+/// Median over [`SCALE_SEGMENT_S`] segments of `|estimated / true path
+/// length - 1| * 100` (module doc); `timestamps_ns[i]` is the time of
+/// `est[i]` and `gt[i]` (increasing). `None` without a usable segment.
+pub fn scale_error_percent(
+    timestamps_ns: &[u64],
+    est: &[Isometry3<f64>],
+    gt: &[Isometry3<f64>],
+) -> Option<f64> {
+    let n = timestamps_ns.len();
+    if est.len() != n || gt.len() != n || n < 2 {
+        return None;
+    }
+    let seg_ns = (SCALE_SEGMENT_S * 1e9) as u64;
+    let t0 = timestamps_ns[0];
+    let segment = |i: usize| (timestamps_ns[i].saturating_sub(t0) / seg_ns) as usize;
+    let count = segment(n - 1) + 1;
+    // Per segment: estimated length, true length, first and last time.
+    let mut segs = vec![(0.0f64, 0.0f64, u64::MAX, 0u64); count];
+    for i in 0..n {
+        let s = &mut segs[segment(i)];
+        s.2 = s.2.min(timestamps_ns[i]);
+        s.3 = s.3.max(timestamps_ns[i]);
+        if i + 1 < n {
+            s.0 += (est[i + 1].translation.vector - est[i].translation.vector).norm();
+            s.1 += (gt[i + 1].translation.vector - gt[i].translation.vector).norm();
+        }
+    }
+    let mut errors: Vec<f64> = segs
+        .iter()
+        .enumerate()
+        .filter(|(k, s)| {
+            let span_s = s.3.saturating_sub(s.2) as f64 * 1e-9;
+            (count == 1 || *k + 1 < count || span_s >= 0.5 * SCALE_SEGMENT_S)
+                && s.1 >= SCALE_MIN_PATH_M
+        })
+        .map(|(_, s)| (s.0 / s.1 - 1.0).abs() * 100.0)
+        .filter(|e| e.is_finite())
+        .collect();
+    if errors.is_empty() {
+        return None;
+    }
+    errors.sort_by(f64::total_cmp);
+    let m = errors.len();
+    Some(if m % 2 == 1 {
+        errors[m / 2]
+    } else {
+        0.5 * (errors[m / 2 - 1] + errors[m / 2])
     })
 }
 
@@ -326,6 +439,102 @@ mod tests {
         let frozen = vec![Isometry3::identity(); gt.len()];
         assert!(ate(&frozen, &gt).unwrap().rmse_m > 1.0);
         assert!(ate(&est[..5], &gt).is_none());
+    }
+
+    #[test]
+    fn rigid_ate_sees_scale_and_the_similarity_does_not() {
+        let gt = trajectory();
+        let g = Isometry3::from_parts(
+            Translation3::new(4.0, -1.0, 2.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.3, 1.2, -0.4)),
+        );
+        // A rigidly moved copy: zero either way.
+        let moved: Vec<Isometry3<f64>> = gt.iter().map(|p| g * p).collect();
+        assert!(ate_se3(&moved, &gt).unwrap() < 1e-9);
+        assert!(ate(&moved, &gt).unwrap().rmse_m < 1e-9);
+        let x: Vec<Vector3<f64>> = moved.iter().map(|p| p.translation.vector).collect();
+        let y: Vec<Vector3<f64>> = gt.iter().map(|p| p.translation.vector).collect();
+        let r = rigid_alignment(&x, &y).unwrap();
+        assert_eq!(r.scale, 1.0);
+        let g_inv = g.inverse();
+        assert!(rotation_angle_between_deg(&r.rotation, &g_inv.rotation.to_rotation_matrix()) < 1e-9);
+        assert!((r.translation - g_inv.translation.vector).norm() < 1e-9);
+        // A scaled copy (about the path's centroid: no shift to absorb):
+        // the similarity fits it exactly, the rigid motion cannot.
+        let mu = y.iter().sum::<Vector3<f64>>() / y.len() as f64;
+        let scaled: Vec<Isometry3<f64>> = moved
+            .iter()
+            .zip(&gt)
+            .map(|(m, p)| {
+                let mut q = *m;
+                let p_scaled = nalgebra::Point3::from(mu + (p.translation.vector - mu) * 1.5);
+                q.translation.vector = (g * p_scaled).coords;
+                q
+            })
+            .collect();
+        assert!(ate(&scaled, &gt).unwrap().rmse_m < 1e-9);
+        let rigid = ate_se3(&scaled, &gt).unwrap();
+        // The best rigid fit of a 1.5x copy leaves a third of the spread.
+        let spread = (y.iter().map(|p| (p - mu).norm_squared()).sum::<f64>() / y.len() as f64).sqrt();
+        assert!((rigid - 0.5 * spread).abs() < 1e-9 * spread.max(1.0), "{rigid} vs {spread}");
+        // A frozen estimate: the spread of the truth, rotation irrelevant.
+        let frozen = vec![Isometry3::identity(); gt.len()];
+        assert!((ate_se3(&frozen, &gt).unwrap() - spread).abs() < 1e-9);
+        assert!(ate_se3(&moved[..5], &gt).is_none());
+    }
+
+    #[test]
+    fn scale_error_is_the_median_segment_length_ratio() {
+        // 36 s at 10 Hz along a wiggly path.
+        let ts: Vec<u64> = (0..360).map(|i| 1_000_000_000 + i * 100_000_000).collect();
+        let gt: Vec<Isometry3<f64>> = (0..360)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                Isometry3::translation(t.sin(), 0.2 * t, (0.5 * t).cos())
+            })
+            .collect();
+        let g = Isometry3::from_parts(
+            Translation3::new(1.0, 2.0, 3.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.5, -0.2, 1.0)),
+        );
+        let scaled: Vec<Isometry3<f64>> = gt
+            .iter()
+            .map(|p| {
+                let mut q = g * p;
+                q.translation.vector *= 1.1;
+                q
+            })
+            .collect();
+        let e = scale_error_percent(&ts, &scaled, &gt).unwrap();
+        assert!((e - 10.0).abs() < 1e-9, "{e}");
+        assert!(scale_error_percent(&ts, &gt, &gt).unwrap() < 1e-12);
+        // Segments 0..10, 10..20, 20..30 s scaled 0.8, 1.05, 1.3 (by the
+        // step's first pose); the 5.9-s tail at 1.3 too: median of 20, 5, 30, 30.
+        let factor = |t: f64| match t {
+            t if t < 10.0 => 0.8,
+            t if t < 20.0 => 1.05,
+            _ => 1.3,
+        };
+        let mut piecewise = vec![gt[0]];
+        for i in 1..gt.len() {
+            let step = gt[i].translation.vector - gt[i - 1].translation.vector;
+            let f = factor((i - 1) as f64 * 0.1);
+            let prev = piecewise[i - 1].translation.vector;
+            piecewise.push(Isometry3::translation(
+                prev.x + f * step.x,
+                prev.y + f * step.y,
+                prev.z + f * step.z,
+            ));
+        }
+        let e = scale_error_percent(&ts, &piecewise, &gt).unwrap();
+        assert!((e - 25.0).abs() < 1e-9, "{e}");
+        // A short tail (< 5 s) is left out: 25 s gives 20, 5 and no tail.
+        let e = scale_error_percent(&ts[..250], &piecewise[..250], &gt[..250]).unwrap();
+        assert!((e - 12.5).abs() < 1e-9, "{e}");
+        // A hover has no usable segment.
+        let still = vec![Isometry3::identity(); 50];
+        assert!(scale_error_percent(&ts[..50], &still, &still).is_none());
+        assert!(scale_error_percent(&ts[..1], &gt[..1], &gt[..1]).is_none());
     }
 
     #[test]

@@ -57,7 +57,7 @@ use nalgebra::Isometry3;
 use serde_json::{json, Value};
 
 use super::bundle::{BaJob, BaStats, BaWorker};
-use super::eval::{ate, path_length, rpe_rot_deg_per_m};
+use super::eval::{ate, ate_se3, path_length, rpe_rot_deg_per_m, scale_error_percent};
 use super::frontend::{CameraFeatures, CameraFrontend};
 use super::odometry::{Odometry, OdometryStats};
 use super::options::PipelineOptions;
@@ -139,6 +139,12 @@ pub struct ReplayReport {
     pub rpe_rot_deg_per_m: Option<f64>,
     /// Similarity scale of the ATE alignment (true metres per estimated one).
     pub ate_scale: Option<f64>,
+    /// ATE after a rigid 6-DoF alignment (no scale), percent of the path.
+    pub ate_se3_percent: Option<f64>,
+    /// Median over 10-s segments of |estimated / true length - 1|, percent.
+    pub scale_error_percent: Option<f64>,
+    /// Poses published with the SCALE_UNOBSERVED or DEGRADED bit.
+    pub flagged_frames: u64,
     pub resets: u32,
     /// Frame sets read but not published.
     pub dropped: u64,
@@ -162,9 +168,12 @@ impl ReplayReport {
             "path_length_m": self.path_length_m,
             "ate_rmse_m": self.ate_rmse_m,
             "ate_percent": self.ate_percent,
+            "ate_se3_percent": self.ate_se3_percent,
+            "scale_error_percent": self.scale_error_percent,
             "rpe_rot_deg_per_m": self.rpe_rot_deg_per_m,
             "resets": self.resets,
             "dropped": self.dropped,
+            "flagged_frames": self.flagged_frames,
             "latency_ms": {
                 "p50": self.latency_ms.p50,
                 "p99": self.latency_ms.p99,
@@ -176,7 +185,7 @@ impl ReplayReport {
     /// Fills the ground-truth metrics from `estimated` and `ground_truth`
     /// (matched by sequence).
     pub fn evaluate(&mut self) {
-        let (mut est, mut gt) = (Vec::new(), Vec::new());
+        let (mut est, mut gt, mut ts) = (Vec::new(), Vec::new(), Vec::new());
         let mut j = 0;
         for e in &self.estimated {
             while j < self.ground_truth.len() && self.ground_truth[j].sequence < e.sequence {
@@ -185,6 +194,7 @@ impl ReplayReport {
             if j < self.ground_truth.len() && self.ground_truth[j].sequence == e.sequence {
                 est.push(e.t_world_rig);
                 gt.push(self.ground_truth[j].t_world_rig);
+                ts.push(e.timestamp_ns);
             }
         }
         if gt.len() < 3 {
@@ -197,6 +207,10 @@ impl ReplayReport {
             self.ate_scale = Some(a.scale);
             self.ate_percent = (len > 0.0).then(|| 100.0 * a.rmse_m / len);
         }
+        self.ate_se3_percent = ate_se3(&est, &gt)
+            .filter(|_| len > 0.0)
+            .map(|rmse| 100.0 * rmse / len);
+        self.scale_error_percent = scale_error_percent(&ts, &est, &gt);
         self.rpe_rot_deg_per_m = rpe_rot_deg_per_m(&est, &gt, 1.0);
     }
 }
@@ -470,6 +484,8 @@ struct SinkOutcome {
     estimated: Vec<TimedPose>,
     error: Option<(usize, SinkError)>,
     resets: u32,
+    /// Poses published with the SCALE_UNOBSERVED or DEGRADED bit.
+    flagged: u64,
 }
 
 /// Most latency samples kept (a ring beyond that).
@@ -788,6 +804,7 @@ impl Pipeline {
             wall_s,
             resets: outcome.resets.max(self.odometry.reset_counter()),
             dropped: frames.saturating_sub(outcome.published),
+            flagged_frames: outcome.flagged,
             latency_ms: percentiles(outcome.latencies_ms),
             counters: counters.snapshot(),
             odometry: self.odometry.stats(),
@@ -987,6 +1004,7 @@ fn sink_loop(
         estimated: Vec::with_capacity(if record { 4096 } else { 0 }),
         error: None,
         resets: 0,
+        flagged: 0,
     };
     let mut ring = 0usize;
     while let Ok(m) = rx.recv() {
@@ -1028,6 +1046,11 @@ fn sink_loop(
             h(&m.pose, latency_ms);
         }
         out.published += 1;
+        if m.pose.status.contains(PoseStatus::SCALE_UNOBSERVED)
+            || m.pose.status.contains(PoseStatus::DEGRADED)
+        {
+            out.flagged += 1;
+        }
         out.resets = out.resets.max(m.pose.reset_counter);
         if record {
             out.estimated.push(TimedPose {

@@ -80,6 +80,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::Rig;
 use crate::sim::flight::Flight;
+use crate::sim::trajectory::Trajectory;
 use crate::sim::hallway::Hallway;
 use crate::sim::texture::{
     footprint_filter, round_i32, sample_filtered_lanes, FootprintFilter, ProceduralOptions,
@@ -408,9 +409,9 @@ impl Renderer {
 
     /// Renders frame set `index` of `flight` at `fps` into `out`, with motion
     /// blur if configured; returns `(t_s, T_world_rig)` at mid-exposure.
-    pub fn render_frame_set(
+    pub fn render_frame_set<F: Trajectory + ?Sized>(
         &self,
-        flight: &Flight,
+        flight: &F,
         index: u64,
         fps: f64,
         out: &mut [Vec<u8>],
@@ -441,7 +442,12 @@ impl Renderer {
     }
 
     /// Renders `frames` frame sets of `flight` at `fps`.
-    pub fn render_flight(&self, flight: &Flight, frames: usize, fps: f64) -> Vec<FrameSet> {
+    pub fn render_flight<F: Trajectory + ?Sized>(
+        &self,
+        flight: &F,
+        frames: usize,
+        fps: f64,
+    ) -> Vec<FrameSet> {
         (0..frames as u64)
             .map(|index| {
                 let mut images = self.new_buffers();

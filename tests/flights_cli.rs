@@ -142,9 +142,21 @@ fn malformed_files_and_options_are_refused_with_the_line() {
     let dir = temp_dir("flights-bad");
     let out = dir.join("out");
     let cases: [(&str, &str, &str); 4] = [
-        ("short.tum", "0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n", "short.tum line 2"),
-        ("word.tum", "# x\n0 0 0 0 0 0 0 1\n0.1 0 zero 0 0 0 0 1\n", "word.tum line 3"),
-        ("time.tum", "0.5 0 0 0 0 0 0 1\n0.4 0 0 0 0 0 0 1\n", "time.tum line 2"),
+        (
+            "short.tum",
+            "0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n",
+            "short.tum line 2",
+        ),
+        (
+            "word.tum",
+            "# x\n0 0 0 0 0 0 0 1\n0.1 0 zero 0 0 0 0 1\n",
+            "word.tum line 3",
+        ),
+        (
+            "time.tum",
+            "0.5 0 0 0 0 0 0 1\n0.4 0 0 0 0 0 0 1\n",
+            "time.tum line 2",
+        ),
         ("one.tum", "0 0 0 0 0 0 0 1\n", "at least 2"),
     ];
     for (name, text, what) in cases {
@@ -156,8 +168,14 @@ fn malformed_files_and_options_are_refused_with_the_line() {
     let tum = dir.join("climb.tum");
     write_tum(&tum, &climb());
     refused(&sim(&["--mount", "1,0,0"], &tum, &out), "--mount");
-    refused(&sim(&["--trajectory-scale", "0"], &tum, &out), "--trajectory-scale");
-    refused(&sim(&["--fps", "10", "--frames", "16"], &tum, &out), "lasts 1.400 s");
+    refused(
+        &sim(&["--trajectory-scale", "0"], &tum, &out),
+        "--trajectory-scale",
+    );
+    refused(
+        &sim(&["--fps", "10", "--frames", "16"], &tum, &out),
+        "lasts 1.400 s",
+    );
     refused(
         &sim(&["--mount", "1,0,0,0"], &PathBuf::from("builtin"), &out),
         "recorded trajectory",
@@ -186,7 +204,10 @@ fn a_flight_leaving_the_clearance_is_refused_with_time_and_position() {
     // The rig starts 0.5 m from the -x wall: refused at the first sample.
     assert!(err.contains("t = 50.000 s"), "{err}");
     assert!(err.contains("(-4.500, "), "{err}");
-    assert!(err.contains("recorded position (0.000, 1.000, 1.500)"), "{err}");
+    assert!(
+        err.contains("recorded position (0.000, 1.000, 1.500)"),
+        "{err}"
+    );
     // Scaled to fit, the same flight renders.
     ok(&sim(
         &["--fps", "2", "--frames", "3", "--trajectory-scale", "0.5"],
@@ -201,7 +222,15 @@ fn aggressive_flight_replays_with_the_metric_error_figures() {
     let dir = temp_dir("flights-aggressive");
     let bag = dir.join("aggressive.mcap");
     ok(&spherevo()
-        .args(["sim", "--trajectory", "aggressive", "--frames", "150", "--seed", "2"])
+        .args([
+            "sim",
+            "--trajectory",
+            "aggressive",
+            "--frames",
+            "150",
+            "--seed",
+            "2",
+        ])
         .arg("--out")
         .arg(&bag)
         .output()

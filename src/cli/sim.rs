@@ -34,11 +34,11 @@ use crate::pipeline::TumWriter;
 use crate::sim::aggressive::Aggressive;
 use crate::sim::flight::Flight;
 use crate::sim::hallway::Hallway;
+use crate::sim::render::{RenderOptions, Renderer, Scene, BUILTIN_FPS, BUILTIN_FRAMES};
+use crate::sim::texture::{write_png_mono8, Texture};
 use crate::sim::trajectory::{
     check_clearance, frames_of, parse_mount, Placement, Recorded, Trajectory,
 };
-use crate::sim::render::{RenderOptions, Renderer, Scene, BUILTIN_FPS, BUILTIN_FRAMES};
-use crate::sim::texture::{write_png_mono8, Texture};
 use crate::track::ImageView;
 
 use super::CliError;
@@ -225,30 +225,30 @@ fn flight(
     hallway: &Hallway,
 ) -> Result<(Box<dyn Trajectory>, u64), CliError> {
     let recorded_only = args.mount.is_some() || args.trajectory_scale != 1.0;
-    let (flight, recorded): (Box<dyn Trajectory>, Option<Recorded>) =
-        match args.trajectory.as_str() {
-            "builtin" | "aggressive" if recorded_only => {
-                return Err(format!(
-                    "--mount and --trajectory-scale apply to a recorded trajectory (a TUM file), \
+    let (flight, recorded): (Box<dyn Trajectory>, Option<Recorded>) = match args.trajectory.as_str()
+    {
+        "builtin" | "aggressive" if recorded_only => {
+            return Err(format!(
+                "--mount and --trajectory-scale apply to a recorded trajectory (a TUM file), \
                      not to `{}`",
-                    args.trajectory
-                )
-                .into());
-            }
-            "builtin" => (Box::new(Flight::builtin(args.seed)), None),
-            "aggressive" => (Box::new(Aggressive::new(args.seed)), None),
-            file => {
-                let placement = Placement {
-                    r_body_rig: match &args.mount {
-                        Some(m) => parse_mount(m)?,
-                        None => Placement::default().r_body_rig,
-                    },
-                    scale: args.trajectory_scale,
-                };
-                let r = Recorded::from_tum(Path::new(file), &placement)?;
-                (Box::new(r.clone()), Some(r))
-            }
-        };
+                args.trajectory
+            )
+            .into());
+        }
+        "builtin" => (Box::new(Flight::builtin(args.seed)), None),
+        "aggressive" => (Box::new(Aggressive::new(args.seed)), None),
+        file => {
+            let placement = Placement {
+                r_body_rig: match &args.mount {
+                    Some(m) => parse_mount(m)?,
+                    None => Placement::default().r_body_rig,
+                },
+                scale: args.trajectory_scale,
+            };
+            let r = Recorded::from_tum(Path::new(file), &placement)?;
+            (Box::new(r.clone()), Some(r))
+        }
+    };
     let whole = flight.duration_s().map(|d| frames_of(d, args.fps));
     let frames = match (args.frames, whole) {
         (Some(n), Some(w)) if n > w && recorded.is_some() => {

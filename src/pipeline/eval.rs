@@ -457,7 +457,9 @@ mod tests {
         let r = rigid_alignment(&x, &y).unwrap();
         assert_eq!(r.scale, 1.0);
         let g_inv = g.inverse();
-        assert!(rotation_angle_between_deg(&r.rotation, &g_inv.rotation.to_rotation_matrix()) < 1e-9);
+        assert!(
+            rotation_angle_between_deg(&r.rotation, &g_inv.rotation.to_rotation_matrix()) < 1e-9
+        );
         assert!((r.translation - g_inv.translation.vector).norm() < 1e-9);
         // A scaled copy (about the path's centroid: no shift to absorb):
         // the similarity fits it exactly, the rigid motion cannot.
@@ -475,8 +477,12 @@ mod tests {
         assert!(ate(&scaled, &gt).unwrap().rmse_m < 1e-9);
         let rigid = ate_se3(&scaled, &gt).unwrap();
         // The best rigid fit of a 1.5x copy leaves a third of the spread.
-        let spread = (y.iter().map(|p| (p - mu).norm_squared()).sum::<f64>() / y.len() as f64).sqrt();
-        assert!((rigid - 0.5 * spread).abs() < 1e-9 * spread.max(1.0), "{rigid} vs {spread}");
+        let spread =
+            (y.iter().map(|p| (p - mu).norm_squared()).sum::<f64>() / y.len() as f64).sqrt();
+        assert!(
+            (rigid - 0.5 * spread).abs() < 1e-9 * spread.max(1.0),
+            "{rigid} vs {spread}"
+        );
         // A frozen estimate: the spread of the truth, rotation irrelevant.
         let frozen = vec![Isometry3::identity(); gt.len()];
         assert!((ate_se3(&frozen, &gt).unwrap() - spread).abs() < 1e-9);

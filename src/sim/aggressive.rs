@@ -302,7 +302,10 @@ mod tests {
             m2 = m2.max(dd.abs());
         }
         assert!((m1 - max_ds()).abs() < 1e-9, "{m1}");
-        assert!((m2 - max_dds()).abs() < 1e-6 && (m2 - 9.372).abs() < 1e-3, "{m2}");
+        assert!(
+            (m2 - max_dds()).abs() < 1e-6 && (m2 - 9.372).abs() < 1e-3,
+            "{m2}"
+        );
         assert_eq!(smoothstep(0.0).0, 0.0);
         assert!((smoothstep(1.0).0 - 1.0).abs() < 1e-12);
     }
@@ -384,17 +387,29 @@ mod tests {
                 prev = w;
                 let up = f.smooth_pose_at(t).rotation * -Vector3::y();
                 tilt_max = tilt_max.max(up.angle(&-Vector3::y()).to_degrees());
-                let vib = f.pose_at(t).rotation.angle_to(&f.smooth_pose_at(t).rotation);
+                let vib = f
+                    .pose_at(t)
+                    .rotation
+                    .angle_to(&f.smooth_pose_at(t).rotation);
                 vib_max = vib_max.max(vib.to_degrees());
                 t += 0.002;
             }
-            assert!(yaw_max >= 200.0 && yaw_max <= 320.0, "seed {seed}: {yaw_max}");
+            assert!(
+                yaw_max >= 200.0 && yaw_max <= 320.0,
+                "seed {seed}: {yaw_max}"
+            );
             assert!(yaw_world_max >= 150.0, "seed {seed}: {yaw_world_max}");
             // Vibration only during the hover: tens of deg/s, no burst.
-            assert!(yaw_hover > 5.0 && yaw_hover < 250.0, "seed {seed}: {yaw_hover}");
+            assert!(
+                yaw_hover > 5.0 && yaw_hover < 250.0,
+                "seed {seed}: {yaw_hover}"
+            );
             // Continuous angular velocity (no step between 2 ms samples).
             assert!(jump < 0.1, "seed {seed}: {jump} rad/s");
-            assert!(tilt_max > 30.0 && tilt_max < 60.0, "seed {seed}: {tilt_max}");
+            assert!(
+                tilt_max > 30.0 && tilt_max < 60.0,
+                "seed {seed}: {tilt_max}"
+            );
             assert!(vib_max > 0.2 && vib_max < 1.1, "seed {seed}: {vib_max}");
         }
     }

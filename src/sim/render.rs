@@ -80,12 +80,12 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::Rig;
 use crate::sim::flight::Flight;
-use crate::sim::trajectory::Trajectory;
 use crate::sim::hallway::Hallway;
 use crate::sim::texture::{
     footprint_filter, round_i32, sample_filtered_lanes, FootprintFilter, ProceduralOptions,
     Texture, MAX_ANISOTROPY, SAMPLE_LANES,
 };
+use crate::sim::trajectory::Trajectory;
 
 /// Faces of the box.
 pub const FACE_COUNT: usize = 6;

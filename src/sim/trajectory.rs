@@ -31,8 +31,8 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Isometry3, Matrix3, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion};
 use nalgebra::Vector3;
+use nalgebra::{Isometry3, Matrix3, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion};
 
 use crate::config::Rig;
 
@@ -191,7 +191,12 @@ pub fn parse_tum(path: &Path, text: &str) -> Result<Vec<TumPose>, TrajectoryErro
             };
             *slot = match s.parse::<f64>() {
                 Ok(x) if x.is_finite() => x,
-                _ => return Err(bad(format!("column {}: `{s}` is not a finite number", k + 1))),
+                _ => {
+                    return Err(bad(format!(
+                        "column {}: `{s}` is not a finite number",
+                        k + 1
+                    )))
+                }
             };
         }
         let q = Quaternion::new(v[7], v[4], v[5], v[6]);
@@ -462,11 +467,31 @@ mod tests {
     #[test]
     fn parse_errors_name_the_file_and_line() {
         let cases = [
-            ("0 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0\n", "b.tum line 2", "7 column"),
-            ("# c\n0 1 2 3 0 0 0 1\n0.1 1 x 3 0 0 0 1\n", "b.tum line 3", "`x`"),
-            ("0 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0 0\n", "b.tum line 2", "quaternion"),
-            ("0 1 2 3 0 0 0 1\n0.2 1 2 3 0 0 0 1\n0.2 1 2 3 0 0 0 1\n", "b.tum line 3", "not after"),
-            ("0 1 2 nan 0 0 0 1\n0.2 1 2 3 0 0 0 1\n", "b.tum line 1", "finite"),
+            (
+                "0 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0\n",
+                "b.tum line 2",
+                "7 column",
+            ),
+            (
+                "# c\n0 1 2 3 0 0 0 1\n0.1 1 x 3 0 0 0 1\n",
+                "b.tum line 3",
+                "`x`",
+            ),
+            (
+                "0 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0 0\n",
+                "b.tum line 2",
+                "quaternion",
+            ),
+            (
+                "0 1 2 3 0 0 0 1\n0.2 1 2 3 0 0 0 1\n0.2 1 2 3 0 0 0 1\n",
+                "b.tum line 3",
+                "not after",
+            ),
+            (
+                "0 1 2 nan 0 0 0 1\n0.2 1 2 3 0 0 0 1\n",
+                "b.tum line 1",
+                "finite",
+            ),
             ("# only\n0 1 2 3 0 0 0 1\n", "b.tum: 1 pose", "at least 2"),
         ];
         for (text, place, what) in cases {
@@ -480,7 +505,10 @@ mod tests {
         let q = parse_mount("0.7071068, 0, 0, 0.7071068").unwrap();
         assert!((q.angle() - std::f64::consts::FRAC_PI_2).abs() < 1e-6);
         for bad in ["1,0,0", "a,b,c,d", "0,0,0,0", "1,0,0,0,0"] {
-            assert!(parse_mount(bad).unwrap_err().to_string().contains("--mount"));
+            assert!(parse_mount(bad)
+                .unwrap_err()
+                .to_string()
+                .contains("--mount"));
         }
     }
 
@@ -512,7 +540,10 @@ mod tests {
         let r_hz = r_hall_zup();
         let c = r.pose_at(0.0).translation.vector;
         // Bounding box centred: x 0..2, y(zup) 0..4, z(zup) 0..1.
-        assert!((c - r_hz * Vector3::new(-1.0, -2.0, -0.5)).norm() < 1e-12, "{c}");
+        assert!(
+            (c - r_hz * Vector3::new(-1.0, -2.0, -0.5)).norm() < 1e-12,
+            "{c}"
+        );
         // A quarter of the way to the second sample.
         let q = r.pose_at(0.25);
         let expect = r_hz * Vector3::new(0.5 - 1.0, -2.0, 0.25 - 0.5);
@@ -596,6 +627,9 @@ mod tests {
         assert!((position_hallway_m.x + 4.5).abs() < 1e-9, "{e}");
         assert!(position_recorded_m.unwrap().norm() < 0.1, "{e}");
         let msg = e.to_string();
-        assert!(msg.contains("t = 10.0") && msg.contains("m in the hallway"), "{msg}");
+        assert!(
+            msg.contains("t = 10.0") && msg.contains("m in the hallway"),
+            "{msg}"
+        );
     }
 }

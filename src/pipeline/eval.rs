@@ -72,8 +72,8 @@ pub fn umeyama(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Similarity> {
     fit(x, y, true)
 }
 
-/// The least-squares rigid motion (Kabsch: rotation and translation, scale
-/// 1) mapping `x[i]` onto `y[i]`; `None` with fewer than 3 pairs, different
+/// The least-squares rigid motion (Kabsch: rotation and translation, unit
+/// scale) mapping `x[i]` onto `y[i]`; `None` with fewer than 3 pairs, different
 /// lengths or non-finite input. With all `x` at one point the rotation is
 /// the identity (any rotation fits equally well).
 pub fn rigid_alignment(x: &[Vector3<f64>], y: &[Vector3<f64>]) -> Option<Similarity> {

@@ -90,7 +90,7 @@ where
         + std::ops::Add<Output = T>
         + std::ops::Mul<f64, Output = T>,
 {
-    let zero = start - start;
+    let zero = start * 0.0;
     let i = moves.partition_point(|m| m.t0 <= t);
     if i == 0 {
         return (start, zero, zero);
@@ -394,10 +394,7 @@ mod tests {
                 vib_max = vib_max.max(vib.to_degrees());
                 t += 0.002;
             }
-            assert!(
-                yaw_max >= 200.0 && yaw_max <= 320.0,
-                "seed {seed}: {yaw_max}"
-            );
+            assert!((200.0..=320.0).contains(&yaw_max), "seed {seed}: {yaw_max}");
             assert!(yaw_world_max >= 150.0, "seed {seed}: {yaw_world_max}");
             // Vibration only during the hover: tens of deg/s, no burst.
             assert!(

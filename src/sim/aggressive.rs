@@ -352,6 +352,12 @@ mod tests {
                 }
                 t += 0.01;
             }
+            eprintln!(
+                "seed {seed}: hover {hover:.2} s (shake {:.1} mm), peak acceleration {:.2} g, \
+                 peak speed {v_max:.2} m/s, {stops} stops",
+                shake * 1e3,
+                a_max / G
+            );
             assert!(shake > 0.0005 && shake < 0.006, "seed {seed}: {shake}");
             assert!(
                 (0.85 * G..=1.1 * G).contains(&a_max),
@@ -394,6 +400,10 @@ mod tests {
                 vib_max = vib_max.max(vib.to_degrees());
                 t += 0.002;
             }
+            eprintln!(
+                "seed {seed}: yaw rate {yaw_max:.0} deg/s (about the vertical {yaw_world_max:.0}), \
+                 tilt {tilt_max:.1} deg, vibration {vib_max:.2} deg, hover rate {yaw_hover:.0} deg/s"
+            );
             assert!((200.0..=320.0).contains(&yaw_max), "seed {seed}: {yaw_max}");
             assert!(yaw_world_max >= 150.0, "seed {seed}: {yaw_world_max}");
             // Vibration only during the hover: tens of deg/s, no burst.

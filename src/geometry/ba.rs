@@ -261,6 +261,10 @@ pub struct BaReport {
     /// `estimate_offset_scale`): the offsets in window units are
     /// `offset_scale * t_cam_rig`.
     pub offset_scale: f64,
+    /// Standard deviation of `offset_scale` (infinite when the window cannot
+    /// tell; 0 without `estimate_offset_scale`). It shrinks with the window's
+    /// rotation: the lever arms `(R - I) t_cam_rig` carry the metre.
+    pub offset_scale_sigma: f64,
 }
 
 /// The bundle adjuster's reusable state (see module doc).
@@ -428,6 +432,16 @@ impl BundleAdjuster {
             }
         }
         report.offset_scale = self.scale;
+        if self.opts.estimate_offset_scale {
+            report.offset_scale_sigma = self.offset_scale_sigma(
+                cams,
+                problem,
+                first_free,
+                report.observations,
+                report.points,
+                report.final_rms_px,
+            );
+        }
         report.solved = true;
         report
     }
@@ -560,7 +574,6 @@ impl BundleAdjuster {
         // With the offset scale, its unknown is the last one, index `ks`.
         let ks = 6 * n_free;
         let est_s = self.opts.estimate_offset_scale;
-        let dim = ks + usize::from(est_s);
         let mut lambda = 1e-4;
         let mut accepted = 0u32;
         let mut cost = self.linearise(cams, problem);
@@ -569,110 +582,12 @@ impl BundleAdjuster {
         // dc = -R^T dv). A stiff penalty on the radial part of dv keeps the
         // system regular, a projection after each step keeps it exact.
         let centre = |r: &Rotation3<f64>, t: &Vector3<f64>| -(r.inverse() * t);
-        let gauge = (self.opts.distance_gauge && fixed >= 1 && fixed < n_poses).then(|| {
-            let c0 = centre(&self.r[0], &self.t[0]);
-            let dist = (centre(&self.r[fixed], &self.t[fixed]) - c0).norm();
-            (c0, dist)
-        });
+        let gauge = self.gauge(fixed);
         let mut tries = 0u32;
         while tries < iterations {
             tries += 1;
             // Reduced camera system.
-            if self.s.nrows() != dim {
-                self.s = DMatrix::zeros(dim, dim);
-                self.rhs = DVector::zeros(dim);
-            }
-            self.s.fill(0.0);
-            self.rhs.fill(0.0);
-            for p in fixed..n_poses {
-                let b = 6 * (p - fixed);
-                let mut u = self.u[p];
-                let floor = DAMPING_FLOOR * u.trace().max(1.0);
-                for d in 0..6 {
-                    u[(d, d)] += lambda * u[(d, d)] + floor;
-                }
-                if let (Some((c0, dist)), true) = (gauge, p == fixed) {
-                    if dist > 1e-9 {
-                        let d = self.r[p] * (centre(&self.r[p], &self.t[p]) - c0) / dist;
-                        let stiff = 1e8 * u.trace().max(1.0);
-                        let mut vv = u.fixed_view_mut::<3, 3>(3, 3);
-                        vv += d * d.transpose() * stiff;
-                    }
-                }
-                self.s.fixed_view_mut::<6, 6>(b, b).copy_from(&u);
-                let g = -self.g_p[p];
-                self.rhs.fixed_rows_mut::<6>(b).copy_from(&g);
-                if est_s {
-                    self.s
-                        .fixed_view_mut::<6, 1>(b, ks)
-                        .copy_from(&self.u_ps[p]);
-                    self.s
-                        .fixed_view_mut::<1, 6>(ks, b)
-                        .copy_from(&self.u_ps[p].transpose());
-                }
-            }
-            if est_s {
-                let floor = DAMPING_FLOOR * self.u_ss.max(1.0);
-                self.s[(ks, ks)] = self.u_ss * (1.0 + lambda) + floor;
-                self.rhs[ks] = -self.g_s;
-            }
-            self.v_inv.clear();
-            self.v_inv.resize(self.x.len(), Matrix3::zeros());
-            self.y.clear();
-            self.y
-                .resize(problem.observations.len(), Matrix6x3::zeros());
-            for l in 0..self.x.len() {
-                if self.n_obs[l] < 2 {
-                    continue;
-                }
-                let mut v = self.v[l];
-                let floor = DAMPING_FLOOR * v.trace().max(1e-12);
-                for d in 0..3 {
-                    v[(d, d)] += lambda * v[(d, d)] + floor;
-                }
-                let Some(vi) = v.try_inverse() else {
-                    continue;
-                };
-                self.v_inv[l] = vi;
-                let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
-                // The scale's row: S_ss -= W_sl V^-1 W_sl^T, rhs_s += W_sl V^-1 g_l.
-                let y_s = (vi * self.w_sl[l]).transpose();
-                if est_s {
-                    self.s[(ks, ks)] -= (y_s * self.w_sl[l])[0];
-                    self.rhs[ks] += (y_s * self.g_l[l])[0];
-                }
-                for ii in a..b {
-                    let i = self.order[ii] as usize;
-                    let pi = problem.observations[i].pose as usize;
-                    if !self.used[i] || pi < fixed {
-                        continue;
-                    }
-                    let y = self.w[i] * vi;
-                    self.y[i] = y;
-                    let bi = 6 * (pi - fixed);
-                    let r = y * self.g_l[l];
-                    let mut rows = self.rhs.fixed_rows_mut::<6>(bi);
-                    rows += r;
-                    if est_s {
-                        let c = y * self.w_sl[l];
-                        let mut col = self.s.fixed_view_mut::<6, 1>(bi, ks);
-                        col -= c;
-                        let mut row = self.s.fixed_view_mut::<1, 6>(ks, bi);
-                        row -= c.transpose();
-                    }
-                    for jj in a..b {
-                        let j = self.order[jj] as usize;
-                        let pj = problem.observations[j].pose as usize;
-                        if !self.used[j] || pj < fixed {
-                            continue;
-                        }
-                        let bj = 6 * (pj - fixed);
-                        let m = y * self.w[j].transpose();
-                        let mut blk = self.s.fixed_view_mut::<6, 6>(bi, bj);
-                        blk -= m;
-                    }
-                }
-            }
+            self.reduce(problem, fixed, lambda, gauge);
             let s = std::mem::replace(&mut self.s, DMatrix::zeros(0, 0));
             let chol = s.clone().cholesky();
             self.s = s;
@@ -755,6 +670,166 @@ impl BundleAdjuster {
             }
         }
         accepted
+    }
+
+    /// The reduced camera system `S dp = rhs` (module doc) at the current
+    /// linearisation, with Marquardt damping `lambda` and the distance
+    /// gauge's penalty on pose `fixed`; poses before `fixed` are held.
+    fn reduce(
+        &mut self,
+        problem: &BaProblem,
+        fixed: usize,
+        lambda: f64,
+        gauge: Option<(Vector3<f64>, f64)>,
+    ) {
+        let n_poses = self.r.len();
+        let ks = 6 * (n_poses - fixed);
+        let est_s = self.opts.estimate_offset_scale;
+        let dim = ks + usize::from(est_s);
+        let centre = |r: &Rotation3<f64>, t: &Vector3<f64>| -(r.inverse() * t);
+        if self.s.nrows() != dim {
+            self.s = DMatrix::zeros(dim, dim);
+            self.rhs = DVector::zeros(dim);
+        }
+        self.s.fill(0.0);
+        self.rhs.fill(0.0);
+        for p in fixed..n_poses {
+            let b = 6 * (p - fixed);
+            let mut u = self.u[p];
+            let floor = DAMPING_FLOOR * u.trace().max(1.0);
+            for d in 0..6 {
+                u[(d, d)] += lambda * u[(d, d)] + floor;
+            }
+            if let (Some((c0, dist)), true) = (gauge, p == fixed) {
+                if dist > 1e-9 {
+                    let d = self.r[p] * (centre(&self.r[p], &self.t[p]) - c0) / dist;
+                    let stiff = 1e8 * u.trace().max(1.0);
+                    let mut vv = u.fixed_view_mut::<3, 3>(3, 3);
+                    vv += d * d.transpose() * stiff;
+                }
+            }
+            self.s.fixed_view_mut::<6, 6>(b, b).copy_from(&u);
+            let g = -self.g_p[p];
+            self.rhs.fixed_rows_mut::<6>(b).copy_from(&g);
+            if est_s {
+                self.s
+                    .fixed_view_mut::<6, 1>(b, ks)
+                    .copy_from(&self.u_ps[p]);
+                self.s
+                    .fixed_view_mut::<1, 6>(ks, b)
+                    .copy_from(&self.u_ps[p].transpose());
+            }
+        }
+        if est_s {
+            let floor = DAMPING_FLOOR * self.u_ss.max(1.0);
+            self.s[(ks, ks)] = self.u_ss * (1.0 + lambda) + floor;
+            self.rhs[ks] = -self.g_s;
+        }
+        self.v_inv.clear();
+        self.v_inv.resize(self.x.len(), Matrix3::zeros());
+        self.y.clear();
+        self.y
+            .resize(problem.observations.len(), Matrix6x3::zeros());
+        for l in 0..self.x.len() {
+            if self.n_obs[l] < 2 {
+                continue;
+            }
+            let mut v = self.v[l];
+            let floor = DAMPING_FLOOR * v.trace().max(1e-12);
+            for d in 0..3 {
+                v[(d, d)] += lambda * v[(d, d)] + floor;
+            }
+            let Some(vi) = v.try_inverse() else {
+                continue;
+            };
+            self.v_inv[l] = vi;
+            let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
+            // The scale's row: S_ss -= W_sl V^-1 W_sl^T, rhs_s += W_sl V^-1 g_l.
+            let y_s = (vi * self.w_sl[l]).transpose();
+            if est_s {
+                self.s[(ks, ks)] -= (y_s * self.w_sl[l])[0];
+                self.rhs[ks] += (y_s * self.g_l[l])[0];
+            }
+            for ii in a..b {
+                let i = self.order[ii] as usize;
+                let pi = problem.observations[i].pose as usize;
+                if !self.used[i] || pi < fixed {
+                    continue;
+                }
+                let y = self.w[i] * vi;
+                self.y[i] = y;
+                let bi = 6 * (pi - fixed);
+                let r = y * self.g_l[l];
+                let mut rows = self.rhs.fixed_rows_mut::<6>(bi);
+                rows += r;
+                if est_s {
+                    let c = y * self.w_sl[l];
+                    let mut col = self.s.fixed_view_mut::<6, 1>(bi, ks);
+                    col -= c;
+                    let mut row = self.s.fixed_view_mut::<1, 6>(ks, bi);
+                    row -= c.transpose();
+                }
+                for jj in a..b {
+                    let j = self.order[jj] as usize;
+                    let pj = problem.observations[j].pose as usize;
+                    if !self.used[j] || pj < fixed {
+                        continue;
+                    }
+                    let bj = 6 * (pj - fixed);
+                    let m = y * self.w[j].transpose();
+                    let mut blk = self.s.fixed_view_mut::<6, 6>(bi, bj);
+                    blk -= m;
+                }
+            }
+        }
+    }
+
+    /// Distance gauge of pose `fixed` (see [`lm`](Self::lm)): the oldest
+    /// centre and the distance it keeps.
+    fn gauge(&self, fixed: usize) -> Option<(Vector3<f64>, f64)> {
+        let n_poses = self.r.len();
+        let centre = |r: &Rotation3<f64>, t: &Vector3<f64>| -(r.inverse() * t);
+        (self.opts.distance_gauge && fixed >= 1 && fixed < n_poses).then(|| {
+            let c0 = centre(&self.r[0], &self.t[0]);
+            let dist = (centre(&self.r[fixed], &self.t[fixed]) - c0).norm();
+            (c0, dist)
+        })
+    }
+
+    /// Standard deviation of the offset-scale factor at the solution
+    /// (module doc, "Offset scale"): `sigma0^2 (S^-1)_ss` of the undamped
+    /// reduced system, the points eliminated, the gauge kept (it fixes the
+    /// window's unit), `sigma0^2 = sum e^2 / (2 n_obs - n_unknowns)`.
+    /// Infinite when the window cannot tell (too few residuals, singular).
+    fn offset_scale_sigma(
+        &mut self,
+        cams: &[BaCamera],
+        problem: &BaProblem,
+        fixed: usize,
+        observations: usize,
+        points: usize,
+        rms_px: f64,
+    ) -> f64 {
+        self.linearise(cams, problem);
+        let gauge = self.gauge(fixed);
+        self.reduce(problem, fixed, 0.0, gauge);
+        let dim = self.s.nrows();
+        let dof = 2.0 * observations as f64 - dim as f64 - 3.0 * points as f64;
+        if dim == 0 || !(dof >= 1.0) {
+            return f64::INFINITY;
+        }
+        let sigma0_2 = rms_px * rms_px * 2.0 * observations as f64 / dof;
+        let Some(ch) = self.s.clone().cholesky() else {
+            return f64::INFINITY;
+        };
+        let mut e = DVector::zeros(dim);
+        e[dim - 1] = 1.0;
+        let var = sigma0_2 * ch.solve(&e)[dim - 1];
+        if var.is_finite() && var > 0.0 {
+            var.sqrt()
+        } else {
+            f64::INFINITY
+        }
     }
 }
 
@@ -1174,6 +1249,13 @@ mod tests {
             "{}",
             rep.offset_scale
         );
+        // Its standard deviation is finite, small, and covers the error.
+        let sigma = rep.offset_scale_sigma;
+        assert!(sigma > 0.0 && sigma < 0.05 * truth_scale, "{rep:?}");
+        assert!(
+            (rep.offset_scale - truth_scale).abs() < 4.0 * sigma,
+            "{rep:?}"
+        );
         let mut b = noisy.clone();
         let plain = BundleAdjuster::new(BaOptions {
             estimate_offset_scale: false,
@@ -1193,6 +1275,40 @@ mod tests {
         let mut c = synthetic_window(&central, 6, 200, 0.3, 14);
         let rep = BundleAdjuster::new(opts).solve(&central, &mut c);
         assert!(rep.solved && rep.offset_scale == 1.0, "{rep:?}");
+        assert!(rep.offset_scale_sigma > 1.0, "{rep:?}");
+    }
+
+    #[test]
+    fn offset_scale_sigma_is_consistent_over_seeds() {
+        // NEES of the offset scale over noisy windows: the mean of
+        // ((s - s_true) / sigma)^2 is 1 for a consistent sigma (chi-square,
+        // 1 dof; 30 samples: 0.45-1.8 at about 99 %).
+        let metric = cams();
+        let truth_scale = 3.0;
+        let scaled: Vec<BaCamera> = metric
+            .iter()
+            .map(|c| BaCamera {
+                t_cam_rig: c.t_cam_rig * truth_scale,
+                ..*c
+            })
+            .collect();
+        let opts = BaOptions {
+            iterations: 40,
+            estimate_offset_scale: true,
+            ..BaOptions::default()
+        };
+        let mut nees = 0.0;
+        let n = 30;
+        for seed in 0..n {
+            let mut prob = synthetic_window(&scaled, 8, 300, 0.5, 100 + seed);
+            let rep = BundleAdjuster::new(opts).solve(&metric, &mut prob);
+            assert!(rep.solved, "{rep:?}");
+            let z = (rep.offset_scale - truth_scale) / rep.offset_scale_sigma;
+            nees += z * z;
+        }
+        nees /= n as f64;
+        eprintln!("offset-scale NEES {nees:.2} over {n} windows");
+        assert!((0.45..=1.8).contains(&nees), "offset-scale NEES {nees}");
     }
 
     #[test]

@@ -344,6 +344,12 @@ pub struct BaStats {
     pub total_solve_ms: f64,
     /// Trajectory units per metre after the last applied solve.
     pub offset_scale: f64,
+    /// Its relative standard deviation from that window's information
+    /// (infinite when the window could not tell, e.g. without rotation).
+    pub offset_scale_sigma: f64,
+    /// Largest rotation between that window's oldest keyframe and any
+    /// other, degrees: what makes the offset scale observable.
+    pub rotation_spread_deg: f64,
 }
 
 /// The window and its link to the solver (see module doc).
@@ -713,6 +719,17 @@ impl BaWindow {
             scale_offsets(&self.metric, self.offset_scale, &mut self.cams);
             self.stats.applied += 1;
             self.stats.offset_scale = self.offset_scale;
+            self.stats.offset_scale_sigma = if self.cfg.estimate_offset_scale {
+                job.report.offset_scale_sigma / job.report.offset_scale
+            } else {
+                f64::INFINITY
+            };
+            self.stats.rotation_spread_deg = job.submitted.first().map_or(0.0, |first| {
+                job.submitted
+                    .iter()
+                    .map(|p| first.rotation.angle_to(&p.rotation).to_degrees())
+                    .fold(0.0, f64::max)
+            });
             self.stats.last = job.report;
             self.stats.last_correction_m = c_world.translation.vector.norm();
             self.stats.last_solve_ms = job.solve_ms;

@@ -156,6 +156,20 @@ pub fn upper_triangle(cov: &Matrix6<f64>) -> [f64; 21] {
     out
 }
 
+/// The symmetric matrix of an [`upper_triangle`].
+pub fn from_upper_triangle(v: &[f64; 21]) -> Matrix6<f64> {
+    let mut m = Matrix6::zeros();
+    let mut k = 0;
+    for i in 0..6 {
+        for j in i..6 {
+            m[(i, j)] = v[k];
+            m[(j, i)] = v[k];
+            k += 1;
+        }
+    }
+    m
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

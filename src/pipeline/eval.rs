@@ -48,7 +48,7 @@ use std::path::Path;
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Vector3};
 
-use super::{PoseEstimate, PoseSink, SinkError};
+use super::{PoseEstimate, PoseSink, PoseStatus, SinkError};
 use crate::geometry::rotation_angle_between_deg;
 
 /// A similarity `y = scale * rotation * x + translation`.
@@ -344,27 +344,59 @@ pub fn write_tum_file<'a>(
     w.flush()
 }
 
-/// A pose sink writing a TUM file (every published pose, lost ones too:
-/// they repeat the held pose).
+/// Index of the first pose published with a known metric scale (no
+/// `SCALE_UNOBSERVED` bit); 0 when there is none. The poses before it are
+/// in the starting guess's units, not metres (`metric_scale` module doc):
+/// the TUM file and the ground-truth figures leave them out, as the
+/// autopilot never receives them. A run that never knew its scale keeps
+/// every pose (all of them flagged).
+pub fn first_metric(statuses: impl IntoIterator<Item = PoseStatus>) -> usize {
+    statuses
+        .into_iter()
+        .position(|s| !s.contains(PoseStatus::SCALE_UNOBSERVED))
+        .unwrap_or(0)
+}
+
+/// A pose sink writing a TUM file: every published pose (lost ones too:
+/// they repeat the held pose), except the leading ones published before
+/// the scale was first known ([`first_metric`]), which are held back and
+/// dropped once it is, or written at the end if it never is.
 #[derive(Debug)]
 pub struct TumFileSink {
     writer: TumWriter<BufWriter<File>>,
+    metric_seen: bool,
+    held: Vec<(u64, Isometry3<f64>)>,
 }
 
 impl TumFileSink {
     pub fn create(path: &Path) -> std::io::Result<Self> {
         Ok(Self {
             writer: TumWriter::new(BufWriter::new(File::create(path)?)),
+            metric_seen: false,
+            held: Vec::with_capacity(1024),
         })
     }
 }
 
 impl PoseSink for TumFileSink {
     fn publish(&mut self, pose: &PoseEstimate) -> Result<(), SinkError> {
+        if !self.metric_seen {
+            if pose.status.contains(PoseStatus::SCALE_UNOBSERVED) {
+                self.held.push((pose.timestamp_ns, pose.t_world_rig));
+                return Ok(());
+            }
+            self.metric_seen = true;
+            self.held.clear();
+        }
         Ok(self.writer.write(pose.timestamp_ns, &pose.t_world_rig)?)
     }
 
     fn finish(&mut self) -> Result<(), SinkError> {
+        if !self.metric_seen {
+            for (ts, p) in self.held.drain(..) {
+                self.writer.write(ts, &p)?;
+            }
+        }
         Ok(self.writer.flush()?)
     }
 }

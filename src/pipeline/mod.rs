@@ -56,6 +56,7 @@ pub mod calibrate;
 pub mod covariance;
 pub mod eval;
 pub mod frontend;
+pub mod metric_scale;
 pub mod odometry;
 pub mod options;
 pub mod runner;

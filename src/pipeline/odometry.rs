@@ -53,6 +53,7 @@ use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3
 use super::bundle::{BaStats, BaWindow};
 use super::covariance::{inflate, propagate, relative_covariance, upper_triangle};
 use super::frontend::CameraFeatures;
+use super::metric_scale::{MetricScale, MetricScaleOptions, MetricStats, WindowScale};
 use super::options::{OdometryConfig, PipelineOptions, ScaleMethod};
 use super::structure::{
     fuse, robust_weighted_mean, scale_observation, triangulate_metric, MIN_OBSERVATIONS,
@@ -195,6 +196,9 @@ pub struct Odometry {
     ys: Vec<Vector3<f64>>,
     /// Bundle adjustment (`[estimator.ba]`), when enabled.
     ba: Option<BaWindow>,
+    /// Units per metre from the windows' offset scale; what is published
+    /// is in metres (`metric_scale` module doc).
+    metric: MetricScale,
     rig: Rig,
     pose_obs: Vec<PoseObservation>,
 }
@@ -253,6 +257,7 @@ impl Odometry {
                 .ba
                 .enabled
                 .then(|| BaWindow::new(&opts.estimator.ba, rig)),
+            metric: MetricScale::new(MetricScaleOptions::default()),
             rig: rig.clone(),
             pose_obs: Vec::with_capacity(cap),
         }
@@ -279,6 +284,11 @@ impl Odometry {
         self.stats
     }
 
+    /// Counters of the metric scale's fusion.
+    pub fn metric_stats(&self) -> MetricStats {
+        self.metric.stats()
+    }
+
     pub fn reset_counter(&self) -> u32 {
         self.reset_counter
     }
@@ -297,6 +307,7 @@ impl Odometry {
             b.reset();
             b.forget_offset_scale();
         }
+        self.metric = MetricScale::new(*self.metric.options());
     }
 
     /// Processes one frame set (`cams[k]` is camera `k`; missing or `!ok`
@@ -309,13 +320,18 @@ impl Odometry {
     ) -> PoseEstimate {
         self.stats.frames += 1;
         self.poll_ba();
-        if !self.has_kf {
-            return self.try_start(sequence, timestamp_ns, cams);
-        }
-        match self.track(sequence, timestamp_ns, cams) {
-            Some(pose) => pose,
-            None => self.fail(sequence, timestamp_ns),
-        }
+        let mut pose = if !self.has_kf {
+            self.try_start(sequence, timestamp_ns, cams)
+        } else {
+            match self.track(sequence, timestamp_ns, cams) {
+                Some(pose) => pose,
+                None => self.fail(sequence, timestamp_ns),
+            }
+        };
+        // Internally in trajectory units; published in metres.
+        self.metric.step(&self.last_pose.translation.vector);
+        self.metric.publish(&mut pose);
+        pose
     }
 
     fn camera<'a>(&self, cams: &'a [CameraFeatures], k: usize) -> Option<&'a CameraFeatures> {
@@ -421,6 +437,7 @@ impl Odometry {
                 // baseline: new length units.
                 if self.speed_m_s.is_none() {
                     b.forget_offset_scale();
+                    self.metric.forget();
                 }
             }
         }
@@ -880,6 +897,22 @@ impl Odometry {
             observations = st.last.observations,
             "bundle adjustment applied"
         );
+        if b.config().estimate_offset_scale {
+            let w = WindowScale {
+                units_per_m: st.offset_scale,
+                sigma_rel: st.offset_scale_sigma,
+                rotation_deg: st.rotation_spread_deg,
+            };
+            let outcome = self.metric.observe(&w, &self.last_pose.translation.vector);
+            tracing::debug!(
+                units_per_m = w.units_per_m,
+                sigma_pct = 100.0 * w.sigma_rel,
+                rotation_deg = w.rotation_deg,
+                ?outcome,
+                fused_units_per_m = self.metric.units_per_m(),
+                "offset scale window"
+            );
+        }
         if !self.has_kf || self.kf.ba_id < c.newest_id || self.kf.ba_id == 0 {
             return;
         }

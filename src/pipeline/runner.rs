@@ -187,7 +187,8 @@ impl ReplayReport {
     pub fn evaluate(&mut self) {
         let (mut est, mut gt, mut ts) = (Vec::new(), Vec::new(), Vec::new());
         let mut j = 0;
-        for e in &self.estimated {
+        let first = super::eval::first_metric(self.estimated.iter().map(|e| e.status));
+        for e in &self.estimated[first..] {
             while j < self.ground_truth.len() && self.ground_truth[j].sequence < e.sequence {
                 j += 1;
             }
@@ -802,7 +803,9 @@ impl Pipeline {
                 0.0
             },
             wall_s,
-            resets: outcome.resets.max(self.odometry.reset_counter()),
+            // Re-initialisations of the odometry (the poses' reset_counter also
+            // counts the one rescale to metres: `metric_scale` module doc).
+            resets: self.odometry.reset_counter(),
             dropped: frames.saturating_sub(outcome.published),
             flagged_frames: outcome.flagged,
             latency_ms: percentiles(outcome.latencies_ms),

@@ -51,6 +51,17 @@
 //! (ok, not lost) was published within `healthy_timeout_s`: a stalled or lost
 //! pipeline falls silent and the autopilot sees the companion go away.
 //! `reset_counter` is the trajectory's re-initialisation count (mod 256).
+//!
+//! # Scale
+//! Positions are metres once the metric scale is known
+//! (`pipeline::metric_scale`). Before that, and whenever it is lost, poses
+//! carry `SCALE_UNOBSERVED` and **no VISION_POSITION_ESTIMATE or ODOMETRY is
+//! sent** (counted in `withheld_scale_unknown`): ArduPilot clamps a position
+//! standard deviation to 10 m and PX4 resets its position to the first
+//! external-vision sample, so a large covariance would not protect the
+//! vehicle from a guessed scale; a missing feed is what both handle (timeout,
+//! failsafe). The first position after the scale became known carries the
+//! `reset_counter` of the rescale to metres.
 
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -393,6 +404,9 @@ pub struct MavlinkSinkStats {
     pub heartbeats: u64,
     pub timesync_requests: u64,
     pub covariance_flagged: u64,
+    /// Poses not sent as a position: the metric scale was not known
+    /// (`SCALE_UNOBSERVED`, module doc "Scale").
+    pub withheld_scale_unknown: u64,
 }
 
 /// The MAVLink publisher (a [`PoseSink`]).
@@ -543,13 +557,18 @@ impl PoseSink for MavlinkSink {
             self.last_good = Some(now);
         }
         let usec = self.usec(pose.timestamp_ns);
-        if self.cfg.vision_position_estimate {
+        // A position whose scale is a guess never reaches the autopilot.
+        let metric = !pose.status.contains(PoseStatus::SCALE_UNOBSERVED);
+        if !metric {
+            self.stats.withheld_scale_unknown += 1;
+        }
+        if self.cfg.vision_position_estimate && metric {
             let (msg, flagged) = vision_position_estimate(&self.frames, pose, usec);
             self.stats.covariance_flagged += u64::from(flagged);
             self.send(&MavMessage::VISION_POSITION_ESTIMATE(msg))?;
             self.stats.vision_position_estimates += 1;
         }
-        if self.cfg.odometry {
+        if self.cfg.odometry && metric {
             let (msg, prev, flagged) = odometry(&self.frames, pose, usec, self.prev.as_ref());
             if !self.cfg.vision_position_estimate {
                 self.stats.covariance_flagged += u64::from(flagged);

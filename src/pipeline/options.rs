@@ -48,7 +48,12 @@ impl Default for TrackerConfig {
             max_features: t.max_features as u32,
             min_features: t.min_features as u32,
             klt_window: t.klt.window as u32,
-            pyramid_levels: t.klt.levels as u32,
+            // 5 (scales 1 to 1/16), not the KLT's 3: with 3 levels tracks that
+            // moved 10-30 px per frame (fast yaw on repetitive photographs)
+            // converge to the wrong place and corrupt the propagated scale
+            // (docs/metric-scale-study.md: a recorded flight's ATE 4.36 % with 3
+            // levels, 1.12 % with 4, 0.024 % with 5; the built-in flight unchanged).
+            pyramid_levels: 5,
             klt_max_iterations: t.klt.max_iterations,
             // Off: RANSAC and the structure's consistency gate reject slipping
             // tracks; on the built-in flight the check costs ~35 % of the
@@ -394,11 +399,15 @@ mod tests {
     fn defaults_are_valid_and_match_the_tracker() {
         let o = PipelineOptions::default();
         assert_eq!(o.validate(), Ok(()));
+        // The service's only departures from the tracker's own defaults: no
+        // forward-backward check, and 5 pyramid levels (TrackerConfig::default).
         let mut t = TrackerOptions::default();
         t.klt.fb_threshold_px = None;
+        t.klt.levels = 5;
         assert_eq!(o.tracker.tracker_options(), t);
         let mut c = o.tracker.clone();
         c.fb_threshold_px = 0.5;
+        c.pyramid_levels = 3;
         assert_eq!(c.tracker_options(), TrackerOptions::default());
     }
 

@@ -305,8 +305,11 @@ def mavlink(out, gt):
         lo = fj["start_ns"] - 1_000_000_000
         hi = fj["start_ns"] + int(fj["wall_s"] * 1e9) + 5_000_000_000
         win = [m for m in vpe if lo <= m["usec"] * 1000 <= hi]
-        check(len(win) == j["published"],
-              f"{name}: one VISION_POSITION_ESTIMATE per published pose ({len(win)} received, {j['published']} published)")
+        # Poses without a known metric scale send no position (README, "Scale").
+        metric = j["published"] - j.get("scale_unobserved", 0)
+        check(len(win) == metric,
+              f"{name}: one VISION_POSITION_ESTIMATE per published metric pose ({len(win)} received, "
+              f"{j['published']} published, {j.get('scale_unobserved', 0)} before the scale was known)")
         resets = sorted({m["reset_counter"] for m in win})
         say(f"    {name}: reset_counter values {resets}")
         if name != "nominal" or not gt:

@@ -127,11 +127,27 @@ fn replay(frames: &str, config: &Path, port: u16) -> Command {
     ])
     .arg("--config")
     .arg(config)
+    .arg("--tum")
+    .arg(tum_of(config))
     .args(["--mavlink", &format!("udpout:127.0.0.1:{port}")])
     .env("RUST_LOG", "info")
     .stdout(Stdio::piped())
     .stderr(Stdio::piped());
     c
+}
+
+/// The replay's TUM output next to `config`.
+fn tum_of(config: &Path) -> PathBuf {
+    config.with_extension("tum")
+}
+
+/// Poses sent to the autopilot as positions: one per pose once the metric
+/// scale is known, which are the TUM file's (README "Scale").
+fn metric_poses(config: &Path) -> u64 {
+    std::fs::read_to_string(tum_of(config))
+        .unwrap()
+        .lines()
+        .count() as u64
 }
 
 /// Poses the replay published: frame sets read less those dropped (its
@@ -197,7 +213,14 @@ fn subscriber_first_with_iceoryx2_defaults() {
     let mavs = last_json(&mav.wait_with_output().unwrap());
     let ipc = last_json(&sub.wait_with_output().unwrap());
     println!("ipc: {ipc}\nmavlink: {mavs}");
-    assert_eq!(mavs["vision_position_estimate"].as_u64(), Some(n), "{mavs}");
+    // Every pose with a known metric scale reached MAVLink.
+    let metric = metric_poses(&config);
+    assert!(metric > 0 && metric <= n, "{metric} of {n}");
+    assert_eq!(
+        mavs["vision_position_estimate"].as_u64(),
+        Some(metric),
+        "{mavs}"
+    );
     assert_eq!(mavs["nan_messages"], 0, "{mavs}");
     // A subscriber buffer of 2 may lose poses if Python falls behind, but
     // it receives from the publisher it let in.
@@ -258,7 +281,13 @@ fn killed_subscriber_stops_nothing() {
     let ipc = last_json(&b.wait_with_output().unwrap());
     let mavs = last_json(&mav.wait_with_output().unwrap());
     println!("new subscriber: {ipc}\nmavlink: {mavs}");
-    assert_eq!(mavs["vision_position_estimate"].as_u64(), Some(n), "{mavs}");
+    let metric = metric_poses(&config);
+    assert!(metric > 0 && metric <= n, "{metric} of {n}");
+    assert_eq!(
+        mavs["vision_position_estimate"].as_u64(),
+        Some(metric),
+        "{mavs}"
+    );
     assert!(ipc["received"].as_u64().unwrap() > 0, "{ipc}");
     assert_eq!(ipc["in_order"], true, "{ipc}");
     assert!(!stderr.contains("ipc=\"degraded\""), "{stderr}");

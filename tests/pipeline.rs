@@ -45,7 +45,8 @@ fn run_offline_reports_json_and_writes_tum() {
         .iter()
         .all(|p| p.status.contains(PoseStatus::OK)));
 
-    // DESIGN.md's replay keys, nothing else.
+    // DESIGN.md's replay keys, nothing else (`skipped_frames` is the bag
+    // source's: the CLI adds it).
     let json = report.to_json();
     let mut keys: Vec<&str> = json
         .as_object()
@@ -59,13 +60,16 @@ fn run_offline_reports_json_and_writes_tum() {
         [
             "ate_percent",
             "ate_rmse_m",
+            "ate_se3_percent",
             "dropped",
+            "flagged_frames",
             "frame_sets_per_s",
             "frames",
             "latency_ms",
             "path_length_m",
             "resets",
-            "rpe_rot_deg_per_m"
+            "rpe_rot_deg_per_m",
+            "scale_error_percent"
         ]
     );
     // A pure rotation has no path: ATE percent is null, not NaN.

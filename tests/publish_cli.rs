@@ -136,9 +136,13 @@ fn realtime_replay_reaches_ipc_and_mavlink_subscribers() {
     let received = ipc["received"].as_u64().unwrap();
     assert!(received * 100 >= published * 99, "{ipc} of {published}");
     assert_eq!(ipc["in_order"], true);
+    // A position for every pose once the metric scale is known: the poses
+    // of the TUM file (it leaves out the ones before; README "Scale").
+    let metric = tum_rows(&est).len() as u64;
+    assert!(metric > 0 && metric < published, "{metric} of {published}");
     assert!(
-        mavs["vision_position_estimate"].as_u64().unwrap() * 100 >= published * 99,
-        "{mavs}"
+        mavs["vision_position_estimate"].as_u64().unwrap() * 100 >= metric * 99,
+        "{mavs} of {metric}"
     );
     assert_eq!(mavs["nan_messages"], 0);
     assert_eq!(mavs["covariance_missing"], 0);
@@ -146,9 +150,14 @@ fn realtime_replay_reaches_ipc_and_mavlink_subscribers() {
         mavs["heartbeat_type18_comp197"].as_u64().unwrap() >= 1,
         "{mavs}"
     );
-    // The subscriber's poses are the replay's TUM output.
+    // The subscriber's poses are the replay's TUM output (which starts at the
+    // first pose with a known metric scale; the subscriber also had the ones before).
     let (a, b) = (tum_rows(&est), tum_rows(&got));
-    for row in &b {
+    assert!(
+        b.iter().any(|r| r[0] < a[0][0]),
+        "the subscriber had the earlier poses"
+    );
+    for row in b.iter().filter(|r| r[0] >= a[0][0]) {
         let m = a
             .iter()
             .find(|r| (r[0] - row[0]).abs() < 1e-9)
@@ -208,11 +217,14 @@ fn replay_over_a_serial_pty() {
     let s = last_json(mav);
     let _ = socat.kill();
     let _ = socat.wait();
-    assert_eq!(
-        s["vision_position_estimate"].as_u64(),
-        Some(FRAMES.parse().unwrap()),
-        "{s}"
+    // One VISION_POSITION_ESTIMATE per pose once the metric scale is known
+    // (the TUM file's poses), none before.
+    let metric = tum_rows(&est).len() as u64;
+    assert!(
+        metric > 0 && metric < FRAMES.parse::<u64>().unwrap(),
+        "{metric}"
     );
+    assert_eq!(s["vision_position_estimate"].as_u64(), Some(metric), "{s}");
     assert_eq!(s["nan_messages"], 0, "{s}");
     assert!(s["heartbeat_type18_comp197"].as_u64().unwrap() >= 1, "{s}");
     let _ = std::fs::remove_dir_all(&dir);

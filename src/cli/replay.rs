@@ -308,6 +308,21 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
             b.offset_scale
         ));
     }
+    let m = &r.metric;
+    s.push_str(&format!(
+        "metric scale: {} ({} of {} windows fused, {} without enough rotation, {} rejected, \
+         {} restarts, {} corrections, lost {} times); {:.4} units per metre, sigma {:.2} %\n",
+        if r.metric_known { "known" } else { "NOT known" },
+        m.fused,
+        m.windows,
+        m.ungated,
+        m.rejected,
+        m.restarts,
+        m.corrections,
+        m.lost,
+        r.units_per_m,
+        100.0 * r.scale_sigma
+    ));
     match r.path_length_m {
         Some(len) => s.push_str(&format!(
             "accuracy vs ground truth (after a 7-DoF similarity alignment): ATE {} m RMSE = {} % \

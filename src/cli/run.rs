@@ -103,6 +103,8 @@ struct StatusCounter {
     ok: u64,
     degraded: u64,
     lost: u64,
+    /// Poses without a known metric scale (no position went to MAVLink).
+    scale_unobserved: u64,
 }
 
 impl PoseSink for StatusCounter {
@@ -113,6 +115,9 @@ impl PoseSink for StatusCounter {
             self.degraded += 1;
         } else {
             self.ok += 1;
+        }
+        if p.status.contains(PoseStatus::SCALE_UNOBSERVED) {
+            self.scale_unobserved += 1;
         }
         Ok(())
     }
@@ -201,6 +206,7 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         "ok": counter.ok,
         "degraded": counter.degraded,
         "lost": counter.lost,
+        "scale_unobserved": counter.scale_unobserved,
         "dropped": report.dropped,
         "resets": report.resets,
         "wall_s": started.elapsed().as_secs_f64(),

@@ -289,6 +289,11 @@ impl Odometry {
         self.metric.stats()
     }
 
+    /// The metric scale's fusion and publishing map.
+    pub fn metric(&self) -> &MetricScale {
+        &self.metric
+    }
+
     pub fn reset_counter(&self) -> u32 {
         self.reset_counter
     }

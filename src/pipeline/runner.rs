@@ -59,6 +59,7 @@ use serde_json::{json, Value};
 use super::bundle::{BaJob, BaStats, BaWorker};
 use super::eval::{ate, ate_se3, path_length, rpe_rot_deg_per_m, scale_error_percent};
 use super::frontend::{CameraFeatures, CameraFrontend};
+use super::metric_scale::MetricStats;
 use super::odometry::{Odometry, OdometryStats};
 use super::options::PipelineOptions;
 use super::{
@@ -153,6 +154,12 @@ pub struct ReplayReport {
     pub odometry: OdometryStats,
     /// Bundle-adjustment counters (None: disabled).
     pub ba: Option<BaStats>,
+    /// The metric scale's fusion (`metric_scale` module doc) at the end.
+    pub metric: MetricStats,
+    pub metric_known: bool,
+    /// Trajectory units per metre in use at the end, and its relative sigma.
+    pub units_per_m: f64,
+    pub scale_sigma: f64,
     /// Published poses (if recorded).
     pub estimated: Vec<TimedPose>,
     /// Ground truth of every frame set read, relative to the first one.
@@ -812,6 +819,10 @@ impl Pipeline {
             counters: counters.snapshot(),
             odometry: self.odometry.stats(),
             ba: self.odometry.ba_stats(),
+            metric: self.odometry.metric_stats(),
+            metric_known: self.odometry.metric().is_metric(),
+            units_per_m: self.odometry.metric().units_per_m(),
+            scale_sigma: self.odometry.metric().sigma_rel(),
             estimated: outcome.estimated,
             ground_truth,
             ..ReplayReport::default()

@@ -37,6 +37,9 @@ pub struct HealthLine {
     pub ok: u64,
     pub degraded: u64,
     pub lost: u64,
+    /// Poses whose metric scale was not known (`SCALE_UNOBSERVED`: no
+    /// position went to the autopilot).
+    pub scale_unobserved: u64,
     /// Mean inliers per pose.
     pub inliers: f64,
     pub latency_p50_ms: f64,
@@ -64,6 +67,7 @@ impl HealthLine {
             ok = self.ok,
             degraded = self.degraded,
             lost = self.lost,
+            scale_unobserved = self.scale_unobserved,
             inliers = round2(self.inliers),
             latency_p50_ms = round2(self.latency_p50_ms),
             latency_p99_ms = round2(self.latency_p99_ms),
@@ -80,13 +84,18 @@ impl HealthLine {
     /// A short summary (systemd `STATUS=`); says `ipc degraded` when so.
     pub fn status_text(&self) -> String {
         format!(
-            "{:.1} fps, {} lost, {} dropped, inliers {:.0}, latency p99 {:.1} ms, resets {}{}",
+            "{:.1} fps, {} lost, {} dropped, inliers {:.0}, latency p99 {:.1} ms, resets {}{}{}",
             self.fps,
             self.lost,
             self.dropped,
             self.inliers,
             self.latency_p99_ms,
             self.resets,
+            if self.scale_unobserved > 0 {
+                ", scale unknown"
+            } else {
+                ""
+            },
             if self.ipc == IpcState::Degraded {
                 ", ipc degraded"
             } else {
@@ -110,6 +119,7 @@ pub struct Health {
     ok: u64,
     degraded: u64,
     lost: u64,
+    scale_unobserved: u64,
     inliers: u64,
     resets: u32,
     last: StageCounters,
@@ -129,6 +139,7 @@ impl Health {
             ok: 0,
             degraded: 0,
             lost: 0,
+            scale_unobserved: 0,
             inliers: 0,
             resets: 0,
             last,
@@ -157,6 +168,9 @@ impl Health {
             self.degraded += 1;
         } else if pose.status.contains(PoseStatus::OK) {
             self.ok += 1;
+        }
+        if pose.status.contains(PoseStatus::SCALE_UNOBSERVED) {
+            self.scale_unobserved += 1;
         }
         self.inliers += u64::from(pose.inliers);
         self.resets = self.resets.max(pose.reset_counter);
@@ -205,6 +219,7 @@ impl Health {
             ok: self.ok,
             degraded: self.degraded,
             lost: self.lost,
+            scale_unobserved: self.scale_unobserved,
             inliers: if self.poses > 0 {
                 self.inliers as f64 / self.poses as f64
             } else {
@@ -225,6 +240,7 @@ impl Health {
         self.ok = 0;
         self.degraded = 0;
         self.lost = 0;
+        self.scale_unobserved = 0;
         self.inliers = 0;
         self.start = Some(now);
         line

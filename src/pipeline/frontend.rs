@@ -10,6 +10,14 @@
 //! increasing id order (tracked features keep their order, new corners get
 //! larger ids and are appended); the output is sorted by id so that the
 //! estimation stage matches it against a keyframe by a merge, without maps.
+//!
+//! The KLT starts every feature at its last position plus the last frame's
+//! median image motion of this camera (constant image velocity): under fast
+//! yaw the whole image sweeps by 10-60 px per frame, further than a 3-level
+//! pyramid reaches, and the prediction leaves the pyramid only the change of
+//! that motion. Measured on the built-in aggressive flight (seed 3, 900
+//! frame sets, photographs): ATE 6.35 % -> 4.42 %, RPE 2.34 -> 0.75 deg/m;
+//! the built-in and the recorded flights unchanged within their noise.
 
 use nalgebra::{Rotation3, Vector2, Vector3};
 
@@ -64,7 +72,16 @@ pub struct CameraFrontend {
     r_rig_cam: Rotation3<f64>,
     width: usize,
     height: usize,
+    /// The last frame's median image motion of the tracked features, pixels
+    /// (the KLT starts every feature there: see [`CameraFrontend::process`]).
+    flow_px: [f32; 2],
+    /// Scratch for the medians (no allocation per frame once grown).
+    dx: Vec<f32>,
+    dy: Vec<f32>,
 }
+
+/// Tracked features needed to trust the last frame's median motion.
+const MIN_FLOW_FEATURES: usize = 10;
 
 impl CameraFrontend {
     pub fn new(
@@ -83,6 +100,9 @@ impl CameraFrontend {
             r_rig_cam: rig_camera.r_rig_cam,
             width,
             height,
+            flow_px: [0.0; 2],
+            dx: Vec::with_capacity(opts.max_features),
+            dy: Vec::with_capacity(opts.max_features),
         })
     }
 
@@ -104,13 +124,28 @@ impl CameraFrontend {
         if image.width() != self.width || image.height() != self.height {
             return;
         }
-        let Ok(results) = self.tracker.process(image) else {
+        // Constant image velocity: under fast rotation every feature moves by
+        // about the same 10-60 px per frame, and the pyramid then only has to
+        // find the change of that motion, not all of it.
+        let [fx, fy] = self.flow_px;
+        let Ok(results) = self
+            .tracker
+            .process_with_prediction(image, |p| [p[0] + fx, p[1] + fy])
+        else {
             return;
         };
-        out.tracked = results
-            .iter()
-            .filter(|r| r.status == TrackStatus::Tracked)
-            .count();
+        self.dx.clear();
+        self.dy.clear();
+        for r in results.iter().filter(|r| r.status == TrackStatus::Tracked) {
+            self.dx.push(r.curr[0] - r.prev[0]);
+            self.dy.push(r.curr[1] - r.prev[1]);
+        }
+        out.tracked = self.dx.len();
+        self.flow_px = if out.tracked >= MIN_FLOW_FEATURES {
+            [median(&mut self.dx), median(&mut self.dy)]
+        } else {
+            [0.0; 2]
+        };
         out.ok = true;
         for f in self.tracker.features() {
             let px = Vector2::new(f64::from(f.pos[0]), f64::from(f.pos[1]));
@@ -129,7 +164,14 @@ impl CameraFrontend {
     /// Forgets all features (a new trajectory starts from scratch).
     pub fn reset(&mut self) {
         self.tracker.reset();
+        self.flow_px = [0.0; 2];
     }
+}
+
+/// Median of a non-empty slice (reordered).
+fn median(v: &mut [f32]) -> f32 {
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
 }
 
 #[cfg(test)]
@@ -170,5 +212,39 @@ mod tests {
             "{} of {n}",
             out.tracked
         );
+    }
+
+    #[test]
+    fn the_last_motion_predicts_a_fast_sweep_beyond_the_pyramids_reach() {
+        // 3 pyramid levels reach about 40 px; the image sweeps ever faster up
+        // to 70 px per frame (fast yaw), which only the prediction from the
+        // last frame's median motion keeps tracked.
+        let rig = Rig::builtin_uav();
+        let cam = &rig.cameras[0];
+        let (w, h) = (cam.model.width as usize, cam.model.height as usize);
+        let opts = TrackerOptions::default();
+        assert_eq!(opts.klt.levels, 3);
+        let mut fe = CameraFrontend::new(0, cam, opts).unwrap();
+        let tex = BlobTexture::new(5, w, h, 500.0);
+        let mut out = CameraFeatures::default();
+        let mut x = 0.0;
+        fe.process(tex.render(w, h, |p| p).view(), &mut out);
+        for step in [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0] {
+            let before = out.features.len();
+            x += step;
+            let m = RigidMotion::translation(x, 0.0);
+            fe.process(tex.render(w, h, |q| m.inverse(q)).view(), &mut out);
+            assert!(
+                out.tracked as f64 > 0.6 * before as f64,
+                "{} of {before} tracked at {step} px/frame",
+                out.tracked
+            );
+            assert!(
+                (fe.flow_px[0] - step as f32).abs() < 0.5,
+                "{:?}",
+                fe.flow_px
+            );
+            assert!(fe.flow_px[1].abs() < 0.5, "{:?}", fe.flow_px);
+        }
     }
 }

@@ -61,9 +61,12 @@
 //! simply runs as it does without bundle adjustment.
 //!
 //! # Measured (`replay --json`, ATE after the 7-DoF alignment)
-//! With / without (`--no-ba`), anchored tracking on: built-in flight
-//! 0.021 % / 0.257 %, photo-textured flight (seed 7) 0.046 % / 0.181 %,
-//! 3000 frame sets 0.0059 % / 0.227 %. Before the offset scale the same
+//! With / without (`--no-ba`), 5 pyramid levels, the metric scale on (with
+//! BA the figures start at the first metric pose, `metric_scale`): built-in
+//! flight 0.005 % / 0.256 %, photo-textured flight (seed 7, six photographs)
+//! 0.012 % / 0.242 %. With 3 levels and before the metric scale: 0.021 % /
+//! 0.257 %, 0.046 % / 0.181 %, and 3000 frame sets 0.0059 % / 0.227 % (not
+//! re-measured). Before the offset scale the same
 //! windows gave 0.180 %, 0.112 % and 0.243 % (and `update_structure` made the
 //! long flight drift apart: 0.54 %, hence it was off then; it is on now).
 //! Offline replay is reproducible: the estimation stage waits for the job in

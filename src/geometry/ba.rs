@@ -1205,19 +1205,23 @@ mod tests {
         assert_eq!(prob.poses[..2], [truth.poses[0], start]);
     }
 
+    /// The cameras with their offsets `t_cam_rig` multiplied by `k`.
+    fn with_offsets_scaled(cams: &[BaCamera], k: f64) -> Vec<BaCamera> {
+        cams.iter()
+            .map(|c| BaCamera {
+                t_cam_rig: c.t_cam_rig * k,
+                ..*c
+            })
+            .collect()
+    }
+
     #[test]
     fn offset_scale_is_recovered() {
         // The window is in units of 1/3 m: its cameras sit 3x farther from
         // the rig origin (in window units) than the metric offsets say.
         let metric = cams();
         let truth_scale = 3.0;
-        let scaled: Vec<BaCamera> = metric
-            .iter()
-            .map(|c| BaCamera {
-                t_cam_rig: c.t_cam_rig * truth_scale,
-                ..*c
-            })
-            .collect();
+        let scaled = with_offsets_scaled(&metric, truth_scale);
         let truth = synthetic_window(&scaled, 8, 300, 0.0, 11);
         let opts = BaOptions {
             iterations: 40,
@@ -1285,13 +1289,7 @@ mod tests {
         // 1 dof; 30 samples: 0.45-1.8 at about 99 %).
         let metric = cams();
         let truth_scale = 3.0;
-        let scaled: Vec<BaCamera> = metric
-            .iter()
-            .map(|c| BaCamera {
-                t_cam_rig: c.t_cam_rig * truth_scale,
-                ..*c
-            })
-            .collect();
+        let scaled = with_offsets_scaled(&metric, truth_scale);
         let opts = BaOptions {
             iterations: 40,
             estimate_offset_scale: true,

@@ -150,6 +150,18 @@ fn metric_poses(config: &Path) -> u64 {
         .count() as u64
 }
 
+/// One VISION_POSITION_ESTIMATE per pose with a known metric scale (of the
+/// `n` published), as pymavlink counted them in `mavs`.
+fn assert_every_metric_pose_reached_mavlink(config: &Path, n: u64, mavs: &serde_json::Value) {
+    let metric = metric_poses(config);
+    assert!(metric > 0 && metric <= n, "{metric} of {n}");
+    assert_eq!(
+        mavs["vision_position_estimate"].as_u64(),
+        Some(metric),
+        "{mavs}"
+    );
+}
+
 /// Poses the replay published: frame sets read less those dropped (its
 /// JSON report, last line of stdout).
 fn published(out: &Output) -> u64 {
@@ -213,14 +225,7 @@ fn subscriber_first_with_iceoryx2_defaults() {
     let mavs = last_json(&mav.wait_with_output().unwrap());
     let ipc = last_json(&sub.wait_with_output().unwrap());
     println!("ipc: {ipc}\nmavlink: {mavs}");
-    // Every pose with a known metric scale reached MAVLink.
-    let metric = metric_poses(&config);
-    assert!(metric > 0 && metric <= n, "{metric} of {n}");
-    assert_eq!(
-        mavs["vision_position_estimate"].as_u64(),
-        Some(metric),
-        "{mavs}"
-    );
+    assert_every_metric_pose_reached_mavlink(&config, n, &mavs);
     assert_eq!(mavs["nan_messages"], 0, "{mavs}");
     // A subscriber buffer of 2 may lose poses if Python falls behind, but
     // it receives from the publisher it let in.
@@ -281,13 +286,7 @@ fn killed_subscriber_stops_nothing() {
     let ipc = last_json(&b.wait_with_output().unwrap());
     let mavs = last_json(&mav.wait_with_output().unwrap());
     println!("new subscriber: {ipc}\nmavlink: {mavs}");
-    let metric = metric_poses(&config);
-    assert!(metric > 0 && metric <= n, "{metric} of {n}");
-    assert_eq!(
-        mavs["vision_position_estimate"].as_u64(),
-        Some(metric),
-        "{mavs}"
-    );
+    assert_every_metric_pose_reached_mavlink(&config, n, &mavs);
     assert!(ipc["received"].as_u64().unwrap() > 0, "{ipc}");
     assert_eq!(ipc["in_order"], true, "{ipc}");
     assert!(!stderr.contains("ipc=\"degraded\""), "{stderr}");

@@ -42,13 +42,13 @@ use nalgebra::{Isometry3, Vector2};
 
 use crate::config::{Config, RefineKind, Rig};
 use crate::experiment::report::Stats;
-use crate::geometry::rig_motion::RigMotionEstimator;
+use crate::pipeline::rig_motion::RigMotionEstimator;
 use crate::pipeline::runner::run_offline;
-use crate::pipeline::sources::{MemorySource, RenderedSource};
 use crate::sim::flight::Flight;
 use crate::sim::hallway::{observe, relative_motion, Hallway, ObserveOptions};
 use crate::sim::motion::{random_motion, MotionSpec};
 use crate::sim::render::{builtin_renderer, Renderer, BUILTIN_FPS, BUILTIN_FRAMES};
+use crate::sim::sources::{MemorySource, RenderedSource};
 use crate::track::{
     CornerDetector, CornerOptions, GrayImage, Klt, KltOptions, KltResult, TrackStatus,
 };

@@ -2,10 +2,25 @@
 //! one spherical camera (Kim, Hwangbo, Kanade, "Motion estimation using
 //! multiple non-overlapping cameras for small unmanned aerial vehicles").
 //!
-//! Data flows one way through the modules: `config` (rig and service
-//! settings) -> `sim` (simulated scenes) -> `geometry` (camera models,
-//! solvers, robust estimation, calibration) -> `experiment` / `bench`
-//! (the paper's figures and the stage timings).
+//! # Layers
+//! The modules form layers, and a module imports only modules of the layers
+//! below its own (never one beside it or above it), so data and
+//! dependencies flow one way: frames come in at layer 3, go through the
+//! pipeline (4), and leave as poses through layer 3 again, while the
+//! configuration (5) and the programs (6, 7) assemble everything from above.
+//!
+//! | layer | modules | job |
+//! |---|---|---|
+//! | 1 | [`geometry`], [`track`] | pure maths: camera models, the rig, solvers, robust estimation; feature tracking on images |
+//! | 2 | [`rig_file`], [`stream`] | the rig file (cameras, devices, mounts); what flows between modules: frame sets, features, poses, their traits, the clock |
+//! | 3 | [`sim`], [`bag`], [`camera`], [`publish`] | frame sources (renderer, MCAP bags, V4L2 cameras) and pose sinks (iceoryx2, MAVLink) |
+//! | 4 | [`pipeline`] | tracking, estimation, bundle adjustment, scale, evaluation: sources to sinks |
+//! | 5 | [`config`] | the service configuration: assembles each module's option table |
+//! | 6 | [`service`], [`experiment`] | the long-running daemon; the paper's experiments |
+//! | 7 | [`cli`], [`bench`] | the subcommands; the stage timings |
+//!
+//! `tests/layers.rs` parses every `crate::` import outside test code and
+//! fails, naming the file and line, on an import that breaks this order.
 pub mod bag;
 pub mod bench;
 pub mod camera;
@@ -15,6 +30,8 @@ pub mod experiment;
 pub mod geometry;
 pub mod pipeline;
 pub mod publish;
+pub mod rig_file;
 pub mod service;
 pub mod sim;
+pub mod stream;
 pub mod track;

@@ -25,8 +25,8 @@ use nalgebra::Vector3;
 use proptest::prelude::*;
 use proptest::test_runner::{Config as PtConfig, RngAlgorithm, TestRng, TestRunner};
 use spherevo::config::{Config, Rig};
-use spherevo::pipeline::sources::RotatingSky;
 use spherevo::pipeline::{run_offline, PoseSink, VecSink};
+use spherevo::sim::sources::RotatingSky;
 
 const SHIPPED: &str = include_str!("../config/spherevo.toml");
 const FILE: &str = "/etc/spherevo/fuzzed.toml";

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use spherevo::config::{Config, Rig, RigConfig};
-use spherevo::pipeline::sources::RotatingSky;
 use spherevo::pipeline::{run_offline, PoseSink, PoseStatus, TumFileSink, VecSink};
+use spherevo::sim::sources::RotatingSky;
 
 /// The built-in rig at half resolution (fast image tests).
 fn small_config() -> Config {
@@ -96,7 +96,6 @@ mod rendered {
 
     use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion};
     use spherevo::config::Rig;
-    use spherevo::pipeline::sources::{MemorySource, RenderedSource};
     use spherevo::pipeline::{
         FrameSet, PipelineBuilder, PipelineError, PipelineOptions, PoseStatus, ReplayReport,
         VecSink,
@@ -104,6 +103,7 @@ mod rendered {
     use spherevo::sim::flight::Flight;
     use spherevo::sim::hallway::Hallway;
     use spherevo::sim::render::{RenderOptions, Renderer, Scene};
+    use spherevo::sim::sources::{MemorySource, RenderedSource};
     use spherevo::track::GrayImage;
 
     use super::small_config;

@@ -8,9 +8,9 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Vector3};
 use spherevo::config::{Config, Rig, RigConfig};
-use spherevo::pipeline::sources::RotatingSky;
 use spherevo::pipeline::{run_offline, PoseEstimate, PoseSink, PoseStatus, TumWriter, VecSink};
 use spherevo::publish::{IpcConfig, IpcSink, IpcSubscriber, RigPose};
+use spherevo::sim::sources::RotatingSky;
 
 fn unique_service(tag: &str) -> IpcConfig {
     IpcConfig {

@@ -12,8 +12,8 @@ use mavlink::MavHeader;
 use nalgebra::{Isometry3, Vector3};
 use spherevo::pipeline::{PoseEstimate, PoseSink, PoseStatus};
 use spherevo::publish::link::{Frame, Framer, LinkStats};
-use spherevo::publish::mavlink::monotonic_ns;
 use spherevo::publish::{MavlinkSink, PublishConfig};
+use spherevo::stream::monotonic_ns;
 
 fn pose(k: u64) -> PoseEstimate {
     let mut cov = [0.0; 21];

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::config::ConfigError;
+use crate::rig_file::ConfigError;
 
 /// An error reading or writing a bag. Every variant names the bag file; those
 /// about one message also name its topic, its index on that topic (0-based, in

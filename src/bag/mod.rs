@@ -49,11 +49,13 @@ mod error;
 pub mod proto;
 mod reader;
 mod scan;
+pub mod source;
 mod stream;
 mod writer;
 
 pub use error::BagError;
 pub use reader::{BagReader, FrameSetRecord, Recovery, SalvageNote};
+pub use source::BagSource;
 pub use stream::FrameSets;
 pub use writer::BagWriter;
 

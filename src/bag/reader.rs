@@ -56,7 +56,7 @@ use super::scan::{indexed_log_times, scan, ChunkEntry, Scan};
 use super::stream::{read_chunk_records, FrameSets};
 use super::writer::rig_attachment_path;
 use super::{crc32, image_topic, proto, BagError, GROUND_TRUTH_TOPIC, PROTOBUF, RIG_ATTACHMENT};
-use crate::config::{ConfigError, RigConfig};
+use crate::rig_file::{ConfigError, RigConfig};
 use crate::track::image::GrayImage;
 
 /// MCAP magic, at both ends of the file.

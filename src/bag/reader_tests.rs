@@ -4,7 +4,7 @@
 use super::*;
 use crate::bag::proto::{PoseInFrame, RawImage};
 use crate::bag::{BagWriter, MONO8, WORLD_FRAME};
-use crate::config::CameraConfig;
+use crate::rig_file::CameraConfig;
 use crate::track::image::ImageView;
 use nalgebra::Vector3;
 use prost::Message as _;

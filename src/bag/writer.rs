@@ -37,7 +37,7 @@ use super::proto::{self, RawImage};
 use super::{
     image_topic, BagError, GROUND_TRUTH_TOPIC, MONO8, PROTOBUF, RIG_ATTACHMENT, WORLD_FRAME,
 };
-use crate::config::RigConfig;
+use crate::rig_file::RigConfig;
 use crate::track::image::ImageView;
 
 /// Upper bound on the uncompressed chunk size: every frame set is its own

@@ -30,7 +30,7 @@
 use std::collections::VecDeque;
 
 use super::{OnMissing, TriggerConfig, TriggerMode};
-use crate::pipeline::FrameSet;
+use crate::stream::FrameSet;
 use crate::track::GrayImage;
 
 /// One captured image.
@@ -221,7 +221,7 @@ impl Assembler {
                     }
                 }
             }
-            let mut slots = [Slot::Pending; crate::pipeline::MAX_CAMERAS];
+            let mut slots = [Slot::Pending; crate::stream::MAX_CAMERAS];
             let n = self.queues.len().min(slots.len());
             for (k, slot) in slots.iter_mut().enumerate().take(n) {
                 *slot = match self.queues[k].front() {

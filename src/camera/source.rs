@@ -39,8 +39,8 @@ use super::assemble::{Assembler, AssemblyStats, Frame};
 use super::trigger::Trigger;
 use super::v4l2::{CaptureError, V4l2Camera};
 use super::{monotonic_ns, TriggerConfig, TriggerMode};
-use crate::config::CameraConfig;
-use crate::pipeline::{FrameSet, FrameSource, SourceError};
+use crate::rig_file::CameraConfig;
+use crate::stream::{FrameSet, FrameSource, SourceError};
 use crate::track::GrayImage;
 
 /// Timeouts and backoff of the capture threads.
@@ -493,7 +493,7 @@ fn camera_thread(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::RigConfig;
+    use crate::rig_file::RigConfig;
 
     #[test]
     fn backoff_doubles_to_the_maximum_and_resets() {

@@ -36,7 +36,7 @@ use v4l::video::Capture;
 use v4l::{Device, Format, FourCC};
 
 use super::device_error::DeviceError;
-use crate::config::{CameraConfig, PixelFormat};
+use crate::rig_file::{CameraConfig, PixelFormat};
 use crate::track::GrayImage;
 
 /// Mmap buffers requested and queued (a driver granting more leaves the

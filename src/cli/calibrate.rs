@@ -15,9 +15,9 @@ use std::path::PathBuf;
 
 use clap::Args;
 
+use crate::bag::BagSource;
 use crate::config::Rig;
 use crate::pipeline::calibrate::{calibrate, CalibrateOptions, CalibrationReport};
-use crate::pipeline::BagSource;
 
 use super::CliError;
 

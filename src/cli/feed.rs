@@ -33,7 +33,8 @@ use clap::Args;
 
 use super::CliError;
 use crate::bag::{BagReader, Recovery};
-use crate::camera::{monotonic_ns, V4l2Output};
+use crate::camera::V4l2Output;
+use crate::stream::monotonic_ns;
 use crate::track::GrayImage;
 
 /// Largest amount of image data held in memory (the bag is preloaded so a

@@ -33,13 +33,15 @@ use std::time::Instant;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::bag::BagSource;
 use crate::bag::Recovery;
 use crate::config::{Config, Rig, RigConfig};
 use crate::pipeline::{
-    eval::write_tum_file, BagSource, FrameSource, MemorySource, Mode, PipelineBuilder,
-    PoseEstimate, PoseSink, RenderedSource, ReplayReport, SinkError, TumFileSink,
+    eval::write_tum_file, FrameSource, Mode, PipelineBuilder, PoseEstimate, PoseSink, ReplayReport,
+    SinkError, TumFileSink,
 };
 use crate::sim::render::BUILTIN_FRAMES;
+use crate::sim::sources::{MemorySource, RenderedSource};
 
 use super::{opt, CliError};
 

@@ -29,12 +29,13 @@ use std::time::{Duration, Instant};
 use clap::Args;
 
 use super::CliError;
-use crate::camera::{monotonic_ns, CameraSource, CaptureOptions};
+use crate::camera::{CameraSource, CaptureOptions};
 use crate::config::{Config, Rig};
 use crate::pipeline::{
     Mode, PipelineBuilder, PoseEstimate, PoseSink, PoseStatus, SinkError, TumFileSink,
 };
 use crate::service::Service;
+use crate::stream::monotonic_ns;
 
 #[derive(Args, Debug, Clone)]
 pub struct RunArgs {

@@ -19,8 +19,8 @@ use crate::geometry::ransac::{
 };
 use crate::geometry::refine_generalized::GeneralizedRefineOptions;
 use crate::geometry::relpose_gyro::translation_given_rotation;
-use crate::geometry::rig_motion::refine_generalized_reclassify;
 use crate::geometry::RelPose;
+use crate::pipeline::rig_motion::refine_generalized_reclassify;
 use crate::sim::hallway::Observations;
 
 /// Re-classification rounds of `sphere_refined` offline (the onboard

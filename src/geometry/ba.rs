@@ -89,7 +89,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::camera::CameraModel;
-use crate::config::Rig;
+use crate::geometry::rig::Rig;
 
 /// One camera of the rig as the cost needs it.
 #[derive(Debug, Clone, Copy, PartialEq)]

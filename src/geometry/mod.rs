@@ -104,6 +104,6 @@ pub mod refine_central;
 pub mod refine_generalized;
 pub mod relpose_5pt;
 pub mod relpose_gyro;
-pub mod rig_motion;
+pub mod rig;
 pub mod scale;
 pub mod triangulate;

@@ -81,10 +81,10 @@ use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 use nalgebra::{Isometry3, Point3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Rig;
 use crate::geometry::ba::{
     BaCamera, BaObservation, BaOptions, BaProblem, BaReport, BundleAdjuster, RobustLoss,
 };
+use crate::geometry::rig::Rig;
 
 /// `[estimator.ba]`: sliding-window bundle adjustment and the motion-only
 /// refinement of every frame set against its keyframe's points.

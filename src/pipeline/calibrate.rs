@@ -43,11 +43,12 @@
 
 use nalgebra::{Rotation3, Vector2, Vector3};
 
-use crate::config::{rows_of, Rig, RigConfig};
 use crate::geometry::calib_rotation::{calibrate_rotation, refine_hand_eye_rotation};
 use crate::geometry::camera::CameraModel;
 use crate::geometry::ransac::{CentralRelposeEstimator, RansacOptions};
+use crate::geometry::rig::Rig;
 use crate::geometry::{rotation_angle_between_deg, EstimateError};
+use crate::rig_file::{rows_of, RigConfig};
 use crate::track::{TrackError, Tracker, TrackerOptions};
 
 use super::{FrameSource, SourceError};

@@ -19,49 +19,13 @@
 //! frame sets, photographs): ATE 6.35 % -> 4.42 %, RPE 2.34 -> 0.75 deg/m;
 //! the built-in and the recorded flights unchanged within their noise.
 
-use nalgebra::{Rotation3, Vector2, Vector3};
+use nalgebra::{Rotation3, Vector2};
 
-use crate::config::RigCamera;
+pub use crate::stream::{CameraFeatures, TrackedBearing};
+
 use crate::geometry::camera::CameraModel;
+use crate::geometry::rig::RigCamera;
 use crate::track::{ImageView, TrackError, TrackStatus, Tracker, TrackerOptions};
-
-/// A live feature of one camera: tracker id and rig-frame bearing.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TrackedBearing {
-    pub id: u64,
-    pub bearing_rig: Vector3<f64>,
-}
-
-/// What one camera contributes to a frame set.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct CameraFeatures {
-    pub camera: usize,
-    /// The image was processed (false: missing, wrong size, tracker error).
-    pub ok: bool,
-    /// Live features after this image, sorted by id (tracked ones and new
-    /// corners).
-    pub features: Vec<TrackedBearing>,
-    /// Features tracked from the previous image.
-    pub tracked: usize,
-}
-
-impl CameraFeatures {
-    /// An empty record for `camera` with room for `capacity` features.
-    pub fn with_capacity(camera: usize, capacity: usize) -> Self {
-        Self {
-            camera,
-            ok: false,
-            features: Vec::with_capacity(capacity),
-            tracked: 0,
-        }
-    }
-
-    pub fn clear(&mut self) {
-        self.ok = false;
-        self.features.clear();
-        self.tracked = 0;
-    }
-}
 
 /// Tracker plus bearing mapping of one camera.
 #[derive(Debug, Clone)]

@@ -55,13 +55,13 @@ use super::covariance::{inflate, propagate, relative_covariance, upper_triangle}
 use super::frontend::CameraFeatures;
 use super::metric_scale::{MetricScale, MetricScaleOptions, MetricStats, WindowScale};
 use super::options::{OdometryConfig, PipelineOptions, ScaleMethod};
+use super::rig_motion::{RigMotion, RigMotionEstimator};
 use super::structure::{
     fuse, robust_weighted_mean, scale_observation, triangulate_metric, MIN_OBSERVATIONS,
 };
 use super::{PoseEstimate, PoseStatus, MAX_CAMERAS};
-use crate::config::Rig;
 use crate::geometry::ba::{refine_pose, PoseObservation};
-use crate::geometry::rig_motion::{RigMotion, RigMotionEstimator};
+use crate::geometry::rig::Rig;
 use crate::geometry::scale::{integrate, scale_ratio};
 use crate::geometry::{angle_between_deg, RelPose};
 
@@ -961,7 +961,7 @@ impl Odometry {
 mod tests {
     use super::*;
     use crate::pipeline::eval::{ate, path_length};
-    use crate::pipeline::sources::PointFeatureScene;
+    use crate::sim::sources::PointFeatureScene;
 
     fn run(
         scene: &mut PointFeatureScene,

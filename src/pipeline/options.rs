@@ -1,5 +1,5 @@
-//! The pipeline's configuration tables: `[tracker]`, `[odometry]` and
-//! `[threads]` (each rejects unknown keys; every key has a default), plus
+//! The pipeline's configuration tables: `[estimator]`, `[tracker]`,
+//! `[odometry]` and `[threads]` (each rejects unknown keys; every key has a default), plus
 //! [`PipelineOptions`], everything a [`Pipeline`](super::Pipeline) needs.
 //!
 //! `validate` methods check values and name the offending key
@@ -7,8 +7,70 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, EstimatorConfig};
 use crate::track::{AnchorOptions, CornerOptions, KltOptions, TrackerOptions};
+
+/// Which epipolar error scores and refines hypotheses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorKind {
+    /// Angle to the epipolar plane on the sphere (default: valid for any bearing).
+    #[default]
+    Angular,
+    /// The paper's image-plane geometric error.
+    PaperGeometric,
+}
+
+/// How the central (spherical) RANSAC estimate is polished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RefineKind {
+    /// LM on the spherical model only (the paper): the onboard default,
+    /// within the frame budget (see `spherevo bench`).
+    #[default]
+    Sphere,
+    /// Then LM with the true camera offsets (removes the sphere's bias; about
+    /// twice the estimator's time).
+    Generalized,
+}
+
+/// `[estimator]`: motion estimation between frame sets.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// Inlier threshold in pixels (converted to an angle per camera focal).
+    pub ransac_threshold_px: f64,
+    pub ransac_confidence: f64,
+    pub ransac_max_iterations: u32,
+    pub ransac_min_iterations: u32,
+    pub error: ErrorKind,
+    pub refine: RefineKind,
+    /// Minimum inliers for a motion to be accepted.
+    pub min_inliers: u32,
+    /// Length given to the first motion: the trajectory's scale until a
+    /// metric source fixes it (Sec. IV-B: monocular-style scale ambiguity).
+    pub initial_baseline_m: f64,
+    /// Seed of the RANSAC sampler (deterministic runs).
+    pub seed: u64,
+    /// `[estimator.ba]`: sliding-window bundle adjustment.
+    pub ba: super::bundle::BaConfig,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self {
+            ransac_threshold_px: 1.5,
+            ransac_confidence: 0.999,
+            ransac_max_iterations: 1000,
+            ransac_min_iterations: 10,
+            error: ErrorKind::Angular,
+            refine: RefineKind::Sphere,
+            min_inliers: 30,
+            initial_baseline_m: 1.0,
+            seed: 42,
+            ba: Default::default(),
+        }
+    }
+}
 
 /// `[tracker]`: the per-camera front end (Shi-Tomasi + pyramidal KLT).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -360,17 +422,6 @@ pub struct PipelineOptions {
 }
 
 impl PipelineOptions {
-    /// The options of a service configuration (its `[estimator]`,
-    /// `[tracker]`, `[odometry]` and `[threads]` tables).
-    pub fn from_config(cfg: &Config) -> Self {
-        Self {
-            estimator: cfg.estimator.clone(),
-            tracker: cfg.tracker.clone(),
-            odometry: cfg.odometry.clone(),
-            threads: cfg.threads.clone(),
-        }
-    }
-
     /// Checks every table; `Err((key, expected))`.
     pub fn validate(&self) -> Result<(), (String, String)> {
         self.estimator.ba.validate()?;

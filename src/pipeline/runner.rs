@@ -66,7 +66,7 @@ use super::{
     FrameSource, PipelineError, PoseEstimate, PoseSink, PoseStatus, SinkError, SourceError,
     MAX_CAMERAS,
 };
-use crate::config::{Config, Rig};
+use crate::geometry::rig::Rig;
 use crate::track::GrayImage;
 
 /// How the pipeline treats time.
@@ -252,10 +252,10 @@ impl PipelineBuilder {
         }
     }
 
-    /// The options of a service configuration (see
-    /// [`PipelineOptions::from_config`]).
-    pub fn from_config(cfg: &Config, rig: &Rig) -> Self {
-        Self::new(rig.clone(), PipelineOptions::from_config(cfg))
+    /// The options of a service configuration (`&config::Config` converts
+    /// into [`PipelineOptions`]).
+    pub fn from_config(cfg: impl Into<PipelineOptions>, rig: &Rig) -> Self {
+        Self::new(rig.clone(), cfg.into())
     }
 
     /// The options the pipeline will run with.
@@ -1090,7 +1090,7 @@ fn sink_loop(
 /// `replay`: the whole pipeline on a source in offline mode (every frame
 /// set), with the configuration's options.
 pub fn run_offline(
-    cfg: &Config,
+    cfg: impl Into<PipelineOptions>,
     rig: &Rig,
     source: impl FrameSource,
     sinks: &mut [&mut (dyn PoseSink + Send)],
@@ -1104,8 +1104,9 @@ pub fn run_offline(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::sources::{MemorySource, RotatingSky, VecSink};
     use crate::pipeline::FrameSet;
+    use crate::pipeline::VecSink;
+    use crate::sim::sources::{MemorySource, RotatingSky};
 
     fn black_frames(rig: &Rig, n: usize) -> Vec<FrameSet> {
         (0..n)

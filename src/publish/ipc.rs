@@ -67,7 +67,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 
 use super::rig_pose::RigPose;
 use super::{IpcConfig, PublishError};
-use crate::pipeline::{PoseEstimate, PoseSink, SinkError};
+use crate::stream::{PoseEstimate, PoseSink, SinkError};
 
 /// The iceoryx2 service flavour of the publisher (ports are `Send`).
 pub type IpcService = ipc_threadsafe::Service;

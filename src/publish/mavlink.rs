@@ -75,7 +75,8 @@ use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuatern
 
 use super::link::{Handler, Link, LinkOptions, LinkStatsSnapshot, LinkUrl};
 use super::{MavlinkConfig, PublishError};
-use crate::pipeline::{PoseEstimate, PoseSink, PoseStatus, SinkError};
+use crate::stream::monotonic_ns;
+use crate::stream::{PoseEstimate, PoseSink, PoseStatus, SinkError};
 
 /// Variance put in place of anything non-finite or negative (m^2, rad^2).
 pub const LARGE_VARIANCE: f32 = 1e6;
@@ -85,20 +86,6 @@ pub const TIMESYNC_MAX_RTT_NS: i64 = 10_000_000;
 
 /// Accepted samples before the offset is used.
 pub const TIMESYNC_CONVERGE_SAMPLES: u64 = 5;
-
-/// CLOCK_MONOTONIC in nanoseconds (the pipeline's time base).
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always
-    // exists on Linux, so the call cannot fail.
-    unsafe {
-        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
-    }
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
 
 /// The rig-to-body mounting and the frame changes of the module doc.
 #[derive(Debug, Clone, Copy, PartialEq)]

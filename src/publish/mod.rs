@@ -35,7 +35,7 @@ pub use link::{Link, LinkStats, LinkUrl};
 pub use mavlink::{MavlinkSink, MountFrames};
 pub use rig_pose::RigPose;
 
-use crate::pipeline::PoseSink;
+use crate::stream::PoseSink;
 
 /// Errors of the publishers, naming the service, URL or device.
 #[derive(Debug, thiserror::Error)]

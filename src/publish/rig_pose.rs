@@ -28,7 +28,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::pipeline::PoseEstimate;
+use crate::stream::PoseEstimate;
 
 /// One pose as it travels through shared memory.
 #[repr(C)]

@@ -14,7 +14,7 @@ use nalgebra::{Isometry3, Vector2, Vector3};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::config::Rig;
+use crate::geometry::rig::Rig;
 use crate::geometry::RelPose;
 
 /// The hallway's dimensions and point density.

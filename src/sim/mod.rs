@@ -11,5 +11,6 @@ pub mod flight;
 pub mod hallway;
 pub mod motion;
 pub mod render;
+pub mod sources;
 pub mod texture;
 pub mod trajectory;

@@ -78,7 +78,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::Rig;
+use crate::geometry::rig::Rig;
 use crate::sim::flight::Flight;
 use crate::sim::hallway::Hallway;
 use crate::sim::texture::{
@@ -783,7 +783,7 @@ impl std::ops::Not for M8 {
 
 /// Unprojects every pixel of a camera and measures the angle between
 /// neighbouring pixels.
-fn camera_rays(cam: &crate::config::RigCamera) -> CamRays {
+fn camera_rays(cam: &crate::geometry::rig::RigCamera) -> CamRays {
     let (w, h) = (cam.model.width as usize, cam.model.height as usize);
     let bearings: Vec<Option<Vector3<f64>>> = (0..w * h)
         .map(|i| {

@@ -37,7 +37,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 use nalgebra::{Isometry3, Matrix3, Point3, Quaternion, Rotation3, Translation3, UnitQuaternion};
 
-use crate::config::Rig;
+use crate::geometry::rig::Rig;
 
 /// Least distance of the rig centre and of every camera centre to any wall
 /// of the hallway, metres.

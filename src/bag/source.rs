@@ -16,10 +16,9 @@ use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
-use crate::bag::{BagError, BagReader, FrameSets, Recovery};
-use crate::config::RigConfig;
-
-use super::{FrameSet, FrameSource, SourceError};
+use super::{BagError, BagReader, FrameSets, Recovery};
+use crate::rig_file::RigConfig;
+use crate::stream::{FrameSet, FrameSource, SourceError};
 
 /// Streams a bag's frame sets (one chunk in memory at a time).
 pub struct BagSource {

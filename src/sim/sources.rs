@@ -1,6 +1,5 @@
-//! Simple sources and sinks: frame sets held in memory ([`MemorySource`],
-//! with optional error injection), a sink that collects poses
-//! ([`VecSink`]), and a synthetic *tracked-feature* generator
+//! Simple sources: frame sets held in memory ([`MemorySource`], with
+//! optional error injection), a synthetic *tracked-feature* generator
 //! ([`PointFeatureScene`]) that exercises the estimation stage without
 //! images: the paper's hallway points projected through the true rig (camera
 //! models, offsets), pixel noise, a tracker-like life cycle of features (a
@@ -23,12 +22,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use super::frontend::{CameraFeatures, TrackedBearing};
-use super::{FrameSet, FrameSource, PoseEstimate, PoseSink, SinkError, SourceError};
-use crate::config::Rig;
-use crate::sim::flight::Flight;
-use crate::sim::hallway::Hallway;
-use crate::sim::render::{builtin_renderer, Renderer, BUILTIN_FPS};
+use super::flight::Flight;
+use super::hallway::Hallway;
+use super::render::{builtin_renderer, Renderer, BUILTIN_FPS};
+use crate::geometry::rig::Rig;
+use crate::stream::{CameraFeatures, FrameSet, FrameSource, SourceError, TrackedBearing};
 use crate::track::synth::BlobTexture;
 use crate::track::GrayImage;
 
@@ -86,30 +84,6 @@ impl FrameSource for MemorySource {
 
     fn recycle(&mut self, _camera: usize, _image: GrayImage) {
         self.recycled += 1;
-    }
-}
-
-/// Collects every published pose.
-#[derive(Debug, Default, Clone)]
-pub struct VecSink {
-    pub poses: Vec<PoseEstimate>,
-    pub finished: bool,
-    /// Fail on this publish call (0-based), for tests.
-    pub fail_at: Option<usize>,
-}
-
-impl PoseSink for VecSink {
-    fn publish(&mut self, pose: &PoseEstimate) -> Result<(), SinkError> {
-        if self.fail_at == Some(self.poses.len()) {
-            return Err(SinkError::Other("injected sink failure".into()));
-        }
-        self.poses.push(*pose);
-        Ok(())
-    }
-
-    fn finish(&mut self) -> Result<(), SinkError> {
-        self.finished = true;
-        Ok(())
     }
 }
 

@@ -5,12 +5,13 @@
 
 use nalgebra::{SMatrix, Vector3};
 
-use crate::config::{ErrorKind, EstimatorConfig, RefineKind, Rig};
+use super::options::{ErrorKind, EstimatorConfig, RefineKind};
 use crate::geometry::epipolar_error::{generalized_error_sq, threshold_sq, EpipolarError};
 use crate::geometry::ransac::{CentralRelposeEstimator, RansacOptions};
 use crate::geometry::refine_generalized::{
     refine_generalized, GeneralizedEstimate, GeneralizedRefineOptions,
 };
+use crate::geometry::rig::Rig;
 use crate::geometry::{EstimateError, RelPose};
 
 /// One frame-set-to-frame-set motion.

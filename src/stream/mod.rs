@@ -1,0 +1,19 @@
+//! What flows between the modules: frame sets in ([`FrameSet`],
+//! [`FrameSource`]), tracked features between the stages
+//! ([`CameraFeatures`]), poses out ([`PoseEstimate`], [`PoseSink`]), and
+//! their time base ([`monotonic_ns`]).
+//!
+//! These types sit below every module that produces or consumes them: the
+//! renderer (`sim`), the bag reader (`bag`) and the cameras (`camera`)
+//! implement [`FrameSource`]; the publishers (`publish`) implement
+//! [`PoseSink`]; the pipeline connects the two without knowing either.
+
+pub mod clock;
+pub mod features;
+pub mod frames;
+pub mod poses;
+
+pub use clock::monotonic_ns;
+pub use features::{CameraFeatures, TrackedBearing};
+pub use frames::{FrameSet, FrameSource, SourceError, MAX_CAMERAS};
+pub use poses::{PoseEstimate, PoseSink, PoseStatus, SinkError, VecSink};

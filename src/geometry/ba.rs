@@ -76,9 +76,6 @@
 //! hundred lines and needs nothing but nalgebra. The solver keeps its buffers
 //! between calls (no allocation once they have grown).
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{
     DMatrix, DVector, Isometry3, Matrix2x3, Matrix3, Matrix6, Matrix6x3, Rotation3, Translation3,
     UnitQuaternion, Vector2, Vector3, Vector6,

@@ -87,9 +87,6 @@
 //! Hand-written: these are a handful of multiply-adds per correspondence,
 //! run on every correspondence for every hypothesis; the kernels loop over
 //! contiguous `f64` arrays in chunks so the compiler can vectorise them.
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use crate::geometry::RelPose;

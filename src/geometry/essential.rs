@@ -41,9 +41,6 @@
 //! 1e-10 in the tests below; this matches the nearest essential matrix to
 //! ~1e-13 for noise up to 1e-2).
 
-// `!(a > b)` deliberately rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use crate::geometry::RelPose;

@@ -45,9 +45,6 @@
 //! The null vector is the eigenvector of the smallest eigenvalue of the
 //! normal matrix `A^T A` (fixed-size, no allocation). Hand-written because
 //! no Rust crate provides generalized relative pose solvers.
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::geometry::essential::motion_from_essential;

@@ -66,9 +66,6 @@
 //! - generalized 17-point baseline: 40-100 ms (17-point samples need
 //!   ~500-1000 iterations at 80% inliers), 0.070 deg, direction 1.6 deg.
 //! - a single camera (300 correspondences) for comparison: ~0.40 deg.
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{SMatrix, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -40,9 +40,6 @@
 //! Hand-written: a 5x5 problem with analytic Jacobians, run several times
 //! per frame inside RANSAC; a general solver crate would allocate and use
 //! numeric derivatives.
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
 use crate::geometry::epipolar_error::EpipolarError;

@@ -60,9 +60,6 @@
 //! Levenberg-Marquardt with the robust losses of `refine_central`; the
 //! information matrix is `J^T W J / sigma^2` over
 //! `(d_rot, d_dir, d_log_scale)`.
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
 use crate::geometry::refine_central::{tangent_basis, RobustLoss};

@@ -87,8 +87,8 @@
 //! counts; baseline split: constraint matrix ~5.4k, elimination ~3.5k,
 //! Sturm construction and root isolation ~3k, Newton polishing ~3k, null
 //! space ~2.4k, back-substitution ~3.4k, about 5 real roots per problem).
-// Index arithmetic mirrors the equations; `!(a > b)` deliberately rejects NaN.
-#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+// Index arithmetic mirrors the equations.
+#![allow(clippy::needless_range_loop)]
 
 use nalgebra::{Matrix3, Matrix4x3, SMatrix, SVector, Vector3, Vector4};
 

@@ -18,9 +18,6 @@
 //! `s_a = (d_a.d_b d_b.w - d_b.d_b d_a.w) / |d_a x d_b|^2`,
 //! `s_b = (d_a.d_a d_b.w - d_a.d_b d_a.w) / |d_a x d_b|^2`.
 
-// `!(a > b)` deliberately rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::Vector3;
 
 use crate::geometry::RelPose;

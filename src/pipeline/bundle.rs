@@ -72,9 +72,6 @@
 //! Offline replay is reproducible: the estimation stage waits for the job in
 //! flight.
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use std::collections::{HashMap, VecDeque};
 
 use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};

@@ -39,9 +39,6 @@
 //! One pose per line: `timestamp_s tx ty tz qx qy qz qw` (seconds with
 //! nanosecond digits).
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;

@@ -45,9 +45,6 @@
 //! construction or grows to the feature count once; the steady state does
 //! not allocate.
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3};
 
 use super::bundle::{BaStats, BaWindow};

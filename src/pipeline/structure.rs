@@ -40,9 +40,6 @@
 //! and a new triangulation) are combined by inverse-variance weights when
 //! they agree within 3 sigma, else rejected (the track is suspect).
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use nalgebra::Vector3;
 
 use crate::geometry::triangulate::closest_points_on_rays;

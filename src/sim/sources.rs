@@ -12,9 +12,6 @@
 //! built-in flight or any list of poses, rendered on demand into recycled
 //! buffers, or all at once into memory for throughput measurements).
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use std::collections::VecDeque;
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};

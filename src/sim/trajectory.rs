@@ -28,9 +28,6 @@
 //! rig centre and every camera centre at the frame times and names the
 //! first time and position that break it.
 
-// `!(a > b)` is deliberate throughout: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use std::fmt;
 use std::path::{Path, PathBuf};
 

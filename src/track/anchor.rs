@@ -45,9 +45,6 @@
 //! Hand-written for the same reasons as the KLT (no allocation-free affine tracker exists in
 //! Rust); all templates live in one slab sized in [`Anchors::new`].
 
-// `!(a > b)` is deliberate: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use super::pyramid::Level;
 
 /// Parameters of the anchored refinement.

@@ -3,7 +3,7 @@
 
 Opens BAG with the `mcap` package (chunk CRCs checked), decodes every message
 with `mcap-protobuf-support` (the schemas embedded in the bag, nothing from
-spherevo), and checks the contract of shared/DESIGN.md "Bag":
+spherevo), and checks the contract of docs/contracts.md "Bag":
 
 - a `rig.toml` attachment that parses as TOML and has [[cameras]] blocks;
 - one `/cam{i}/image` channel per camera, `foxglove.RawImage`, protobuf;

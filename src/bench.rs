@@ -1,7 +1,7 @@
 //! `spherevo bench`: stage timings as medians over many runs.
 //!
 //! `estimator`: the configured motion estimator on the point simulator at
-//! the fixed load of DESIGN.md — three cameras x 300 correspondences, 20 %
+//! the fixed load of `docs/contracts.md` — three cameras x 300 correspondences, 20 %
 //! outliers, 1 px noise, the paper's hallway and rig — single-threaded.
 //! The hallway is sampled more densely than the paper's 300 points per wall
 //! so that every camera sees 300 points; the geometry is the paper's.

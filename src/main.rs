@@ -1,4 +1,4 @@
-//! `spherevo`: the command line (DESIGN.md). Each subcommand is a thin shell
+//! `spherevo`: the command line (`docs/contracts.md`). Each subcommand is a thin shell
 //! over the library; `--json` prints one JSON object as the last stdout line.
 
 use std::path::PathBuf;

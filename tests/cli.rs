@@ -1,5 +1,5 @@
 //! The command line as users and scripts see it: exit codes, errors that
-//! name the file and key, and the JSON last line of DESIGN.md.
+//! name the file and key, and the JSON last line of docs/contracts.md.
 
 use std::process::Command;
 

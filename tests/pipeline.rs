@@ -45,7 +45,7 @@ fn run_offline_reports_json_and_writes_tum() {
         .iter()
         .all(|p| p.status.contains(PoseStatus::OK)));
 
-    // DESIGN.md's replay keys, nothing else (`skipped_frames` is the bag
+    // The replay keys of docs/contracts.md, nothing else (`skipped_frames` is the bag
     // source's: the CLI adds it).
     let json = report.to_json();
     let mut keys: Vec<&str> = json

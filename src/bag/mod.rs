@@ -20,7 +20,7 @@
 //!   reader's salvage mode ([`Recovery::Salvage`]) reads such a bag, and one
 //!   with damaged chunks, by a linear scan (`reader` module doc).
 //!
-//! # Layout (the contract of `shared/DESIGN.md`, section "Bag")
+//! # Layout (the contract of `docs/contracts.md`, section "Bag")
 //! | topic | schema | content |
 //! |---|---|---|
 //! | `/cam{i}/image` | `foxglove.RawImage` | mono8, `frame_id` = camera `i`'s name, `step >= width`, `data.len() == step * height` |

@@ -7,7 +7,7 @@
 //! (it carries ground truth) its `rig.toml` rotations are the truth, and
 //! `rotation_error_deg` compares the estimate with them; otherwise it is
 //! `null`. `--out FILE` writes the bag's rig with the estimated rotations;
-//! `--json` prints DESIGN.md's calibrate object as the last stdout line.
+//! `--json` prints the calibrate object of `docs/contracts.md` as the last stdout line.
 //! A damaged bag is salvaged (warnings name what was skipped) unless
 //! `--strict`.
 

@@ -1,4 +1,4 @@
-//! The subcommands of the `spherevo` binary (DESIGN.md, "Command line"),
+//! The subcommands of the `spherevo` binary (`docs/contracts.md`, "Command line"),
 //! one file each: argument parsing (clap) and the thin glue between the
 //! library's stages. `src/main.rs` only dispatches.
 //!

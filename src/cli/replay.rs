@@ -18,7 +18,7 @@
 //!
 //! Output: a short human summary (ATE, path length, rate, resets, drops,
 //! latency), `--tum`/`--tum-gt` trajectories, `--plot` a top and side view of
-//! both trajectories (SVG), and with `--json` DESIGN.md's replay object as
+//! both trajectories (SVG), and with `--json` the replay object of `docs/contracts.md` as
 //! the last line of stdout.
 //!
 //! A damaged bag (cut off, chunks failing their CRC) is salvaged: every

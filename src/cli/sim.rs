@@ -1,5 +1,5 @@
 //! `spherevo sim --out PATH`: renders a synthetic flight of the rig through
-//! the textured hallway (DESIGN.md): a bag when PATH ends in `.mcap`,
+//! the textured hallway (`docs/contracts.md`): a bag when PATH ends in `.mcap`,
 //! otherwise a folder of `cam{i}/{n:06}.png` + `groundtruth.tum` (the
 //! renderer's `T_world_rig`, hallway frame) + `rig.toml`.
 //!

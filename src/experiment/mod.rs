@@ -31,7 +31,7 @@ use crate::sim::motion::{random_motion, MotionSpec};
 use methods::{rot_err, tdir_err, Estimators};
 use report::{Report, Row, Stats};
 
-/// The experiments (DESIGN.md names).
+/// The experiments (the names of `docs/contracts.md`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ExperimentName {
     CalibAccuracy,

@@ -1,5 +1,5 @@
 //! Experiment results: per-method statistics over trials, printed as a
-//! human-readable table followed by the JSON line of DESIGN.md:
+//! human-readable table followed by the JSON line of `docs/contracts.md`:
 //! `{"experiment", "x_name", "unit", "trials", "rows": [{"x", "<method>": {"mean", "std", "median"}}]}`.
 
 use serde_json::{json, Map, Value};
@@ -63,7 +63,7 @@ pub struct Report {
 }
 
 impl Report {
-    /// The DESIGN.md JSON object. Non-finite numbers become `null`.
+    /// The JSON object of `docs/contracts.md`. Non-finite numbers become `null`.
     pub fn to_json(&self) -> Value {
         let num = |x: f64| if x.is_finite() { json!(x) } else { Value::Null };
         let rows: Vec<Value> = self

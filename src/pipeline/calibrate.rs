@@ -163,7 +163,7 @@ impl CalibrationReport {
         out
     }
 
-    /// DESIGN.md's calibrate object:
+    /// The calibrate JSON object of `docs/contracts.md`:
     /// `{"cameras": [{"name", "rotation_error_deg", "measurements"}], "residual_deg"}`.
     pub fn to_json(&self) -> serde_json::Value {
         let cameras: Vec<_> = self

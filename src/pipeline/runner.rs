@@ -123,7 +123,7 @@ pub struct StageCounters {
     pub sink_errors: u64,
 }
 
-/// What a run produced (DESIGN.md's replay JSON plus the trajectories).
+/// What a run produced (the replay JSON of `docs/contracts.md` plus the trajectories).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ReplayReport {
     /// Frame sets read from the source.
@@ -167,7 +167,7 @@ pub struct ReplayReport {
 }
 
 impl ReplayReport {
-    /// DESIGN.md's replay JSON object.
+    /// The replay JSON object of `docs/contracts.md`.
     pub fn to_json(&self) -> Value {
         json!({
             "frames": self.frames,

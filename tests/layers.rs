@@ -62,10 +62,7 @@ fn blank_comments_and_literals(text: &str) -> String {
                     i += 1;
                 }
             }
-        } else if c[i] == 'r'
-            && (next == Some('"') || next == Some('#'))
-            && starts_word(&c, i)
-        {
+        } else if c[i] == 'r' && (next == Some('"') || next == Some('#')) && starts_word(&c, i) {
             // Raw string r"..." or r#"..."#.
             let mut j = i + 1;
             let mut hashes = 0;

@@ -25,7 +25,7 @@
 //! |---|---|---|
 //! | `/cam{i}/image` | `foxglove.RawImage` | mono8, `frame_id` = camera `i`'s name, `step >= width`, `data.len() == step * height` |
 //! | `/rig/ground_truth` | `foxglove.PoseInFrame` | simulated bags only: `T_world_rig`, `frame_id = "world"` |
-//! | attachment `rig.toml` | `application/toml` | the [`RigConfig`](crate::config::RigConfig) of the cameras above |
+//! | attachment `rig.toml` | `application/toml` | the [`RigConfig`](crate::rig_file::RigConfig) of the cameras above |
 //!
 //! Camera `i` is the `i`-th `[[cameras]]` block of `rig.toml`. Every message of
 //! one frame set has the same log time, which is also the message's own

@@ -11,7 +11,8 @@ use mavlink::ardupilotmega::{MavMessage, MavType};
 use mavlink::peek_reader::PeekReader;
 use nalgebra::{Isometry3, Vector3};
 use spherevo::pipeline::{PoseEstimate, PoseSink, PoseStatus, TumWriter};
-use spherevo::publish::mavlink::{monotonic_ns, vision_position_estimate};
+use spherevo::publish::mavlink::vision_position_estimate;
+use spherevo::stream::monotonic_ns;
 use spherevo::publish::{MavlinkSink, MountFrames, PublishConfig};
 
 fn pose(k: u64, t0_ns: u64) -> PoseEstimate {

@@ -12,8 +12,8 @@ use mavlink::peek_reader::PeekReader;
 use nalgebra::{Isometry3, Vector3};
 use spherevo::pipeline::{PoseEstimate, PoseSink, PoseStatus, TumWriter};
 use spherevo::publish::mavlink::vision_position_estimate;
-use spherevo::stream::monotonic_ns;
 use spherevo::publish::{MavlinkSink, MountFrames, PublishConfig};
+use spherevo::stream::monotonic_ns;
 
 fn pose(k: u64, t0_ns: u64) -> PoseEstimate {
     let mut cov = [0.0; 21];

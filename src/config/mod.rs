@@ -154,7 +154,7 @@ pub struct EstimatorConfig {
 impl Default for EstimatorConfig {
     fn default() -> Self {
         Self {
-            ransac_threshold_px: 1.5,
+            ransac_threshold_px: crate::geometry::ransac::DEFAULT_THRESHOLD_PX,
             ransac_confidence: 0.999,
             ransac_max_iterations: 1000,
             ransac_min_iterations: 10,
@@ -322,6 +322,18 @@ impl Config {
                 "initial_baseline_m",
                 "expected a positive length in metres",
             ));
+        }
+        // The estimator's own check of the options it is built with, its
+        // fields reported under their keys.
+        let rig = Rig::from_cameras(&self.cameras);
+        if let Err(bad) = crate::geometry::rig_motion::ransac_options(e, &rig).validate() {
+            let (key, message) = match bad {
+                crate::geometry::EstimateError::InvalidOption { field, reason } => {
+                    (ransac_option_key(field), reason.to_string())
+                }
+                other => ("ransac_threshold_px", other.to_string()),
+            };
+            return Err(err(key, &message));
         }
         self.publish
             .validate()
@@ -502,6 +514,18 @@ impl Rig {
     }
 }
 
+/// The `[estimator]` key of a `RansacOptions` field (the fields the
+/// config does not expose keep their names).
+fn ransac_option_key(field: &'static str) -> &'static str {
+    match field {
+        "threshold_rad" => "ransac_threshold_px",
+        "confidence" => "ransac_confidence",
+        "min_iterations" => "ransac_min_iterations",
+        "max_iterations" => "ransac_max_iterations",
+        other => other,
+    }
+}
+
 /// Writes rig cameras back as rig TOML (for `calibrate --out`).
 pub fn rig_to_toml(cameras: &[CameraConfig]) -> String {
     RigConfig {
@@ -583,6 +607,22 @@ mod tests {
         assert!(e.message.contains("fancy"), "{e}");
     }
 
+    /// A threshold that passes the pixel check but gives no usable angle
+    /// (1e-323 px / 380 px underflows to 0) is caught by the estimator's
+    /// own option check and reported under its key; the default passes.
+    #[test]
+    fn estimator_option_check_is_reported_under_its_key() {
+        let text = format!("{BUILTIN_UAV_RIG}\n[estimator]\nransac_threshold_px = 1e-323\n");
+        let e = Config::from_toml_str(&text, p()).unwrap_err();
+        assert_eq!(e.key, "estimator.ransac_threshold_px", "{e}");
+        assert!(e.message.contains("positive"), "{e}");
+        assert!(Config::from_toml_str(BUILTIN_UAV_RIG, p()).is_ok());
+        assert_eq!(
+            EstimatorConfig::default().ransac_threshold_px,
+            crate::geometry::ransac::DEFAULT_THRESHOLD_PX
+        );
+    }
+
     #[test]
     fn bad_estimator_value_is_named() {
         let text = format!("{BUILTIN_UAV_RIG}\n[estimator]\nransac_confidence = 1.5\n");
@@ -600,7 +640,7 @@ mod tests {
         assert_eq!(cfg.estimator.ba.window, 6);
         assert_eq!(
             cfg.estimator.ba.loss,
-            crate::geometry::ba::RobustLoss::Cauchy
+            crate::geometry::ba::LossKind::Cauchy
         );
         assert!(cfg.estimator.ba.enabled);
         let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\nwindoww = 6\n");

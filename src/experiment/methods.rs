@@ -17,6 +17,7 @@ use rand_distr::{Distribution, Normal};
 use crate::geometry::ransac::{
     CentralRelposeEstimator, GeneralizedRelposeEstimator, RansacOptions,
 };
+use crate::geometry::ray_pairs::RayPairs;
 use crate::geometry::refine_generalized::GeneralizedRefineOptions;
 use crate::geometry::relpose_gyro::translation_given_rotation;
 use crate::geometry::rig_motion::refine_generalized_reclassify;
@@ -96,12 +97,10 @@ impl Estimators {
         }
         self.mask.clear();
         self.mask.extend_from_slice(self.central.inliers());
+        let rays = RayPairs::new(&obs.b_1, &obs.b_2, &obs.cam, centres).ok()?;
         let r = refine_generalized_reclassify(
             &est.pose,
-            &obs.b_1,
-            &obs.b_2,
-            &obs.cam,
-            centres,
+            &rays,
             &mut self.mask,
             self.threshold_rad,
             EXPERIMENT_ROUNDS,
@@ -113,8 +112,9 @@ impl Estimators {
 
     /// `generalized`: 17-point RANSAC + generalized refinement.
     pub fn generalized(&mut self, obs: &Observations, centres: &[Vector3<f64>]) -> Option<RelPose> {
+        let rays = RayPairs::new(&obs.b_1, &obs.b_2, &obs.cam, centres).ok()?;
         self.generalized
-            .estimate(&obs.b_1, &obs.b_2, &obs.cam, centres)
+            .estimate(&rays)
             .ok()
             .map(|e| e.refined.pose_unit)
     }

@@ -89,6 +89,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::camera::CameraModel;
+pub use crate::geometry::robust_loss::LossKind;
+use crate::geometry::robust_loss::RobustLoss;
 use crate::config::Rig;
 
 /// One camera of the rig as the cost needs it.
@@ -141,44 +143,13 @@ impl BaCamera {
     }
 }
 
-/// Robust loss on the reprojection error (module doc).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RobustLoss {
-    #[default]
-    Huber,
-    Cauchy,
-}
-
-impl RobustLoss {
-    /// `(rho(e^2), weight)` of an error of squared norm `e2`, scale `delta`.
-    #[inline]
-    fn eval(self, e2: f64, delta: f64) -> (f64, f64) {
-        let d2 = delta * delta;
-        match self {
-            RobustLoss::Huber => {
-                if e2 <= d2 {
-                    (e2, 1.0)
-                } else {
-                    let e = e2.sqrt();
-                    (2.0 * delta * e - d2, delta / e)
-                }
-            }
-            RobustLoss::Cauchy => {
-                let q = e2 / d2;
-                (d2 * q.ln_1p(), 1.0 / (1.0 + q))
-            }
-        }
-    }
-}
-
 /// Solver settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaOptions {
     /// LM iterations (accepted or not) of the main solve.
     pub iterations: u32,
     /// Robust loss and its scale, pixels.
-    pub loss: RobustLoss,
+    pub loss: LossKind,
     pub loss_scale_px: f64,
     /// Observations above this reprojection error are dropped after the
     /// solve, pixels.
@@ -198,7 +169,7 @@ impl Default for BaOptions {
     fn default() -> Self {
         Self {
             iterations: 10,
-            loss: RobustLoss::Huber,
+            loss: LossKind::Huber,
             loss_scale_px: 1.0,
             outlier_px: 3.0,
             fixed_poses: 2,
@@ -488,7 +459,7 @@ impl BundleAdjuster {
     /// Robust cost at the trial values (`None`: some point left the images'
     /// valid range, a worse step).
     fn cost_try(&self, cams: &[BaCamera], problem: &BaProblem) -> f64 {
-        let delta = self.opts.loss_scale_px;
+        let loss: RobustLoss = self.opts.loss.with_scale(self.opts.loss_scale_px);
         let mut c = 0.0;
         for o in problem.observations.iter().filter(|o| o.inlier) {
             if self.n_obs[o.point as usize] < 2 {
@@ -499,8 +470,8 @@ impl BundleAdjuster {
             let cam = &cams[o.camera as usize];
             let p_cam = cam.r_cam_rig * x_rig + cam.t_cam_rig * self.scale_try;
             match cam.model.project(&p_cam) {
-                Some(px) => c += self.opts.loss.eval((px - o.pixel).norm_squared(), delta).0,
-                None => c += self.opts.loss.eval(1e6, delta).0,
+                Some(px) => c += loss.evaluate((px - o.pixel).norm_squared()).0,
+                None => c += loss.evaluate(1e6).0,
             }
         }
         c
@@ -510,7 +481,7 @@ impl BundleAdjuster {
     fn linearise(&mut self, cams: &[BaCamera], problem: &BaProblem) -> f64 {
         let n_poses = self.r.len();
         let n_pts = self.x.len();
-        let delta = self.opts.loss_scale_px;
+        let loss: RobustLoss = self.opts.loss.with_scale(self.opts.loss_scale_px);
         self.u.clear();
         self.u.resize(n_poses, Matrix6::zeros());
         self.g_p.clear();
@@ -540,11 +511,11 @@ impl BundleAdjuster {
             let x_rig = self.r[p] * self.x[l] + self.t[p];
             let Some((px, a, js)) = cams[o.camera as usize].project_scaled(&x_rig, self.scale)
             else {
-                cost += self.opts.loss.eval(1e6, delta).0;
+                cost += loss.evaluate(1e6).0;
                 continue;
             };
             let e = px - o.pixel;
-            let (rho, wt) = self.opts.loss.eval(e.norm_squared(), delta);
+            let (rho, wt) = loss.evaluate(e.norm_squared());
             cost += rho;
             let mut jp = nalgebra::Matrix2x6::zeros();
             let skew = -x_rig.cross_matrix();
@@ -883,7 +854,7 @@ pub fn refine_pose(
     obs: &[PoseObservation],
     opts: &BaOptions,
 ) -> Option<PoseRefinement> {
-    let delta = opts.loss_scale_px;
+    let loss: RobustLoss = opts.loss.with_scale(opts.loss_scale_px);
     let limit2 = opts.outlier_px * opts.outlier_px;
     let mut r = t_rig_ref.rotation.to_rotation_matrix();
     let mut t = t_rig_ref.translation.vector;
@@ -904,7 +875,7 @@ pub fn refine_pose(
             if !e2.is_finite() || (gate && e2 > limit2) {
                 continue;
             }
-            let (rho, wt) = opts.loss.eval(e2, delta);
+            let (rho, wt) = loss.evaluate(e2);
             cost += rho;
             sq += e2;
             n += 1;

@@ -249,7 +249,7 @@ fn validate(a: &[Rotation3<f64>], b: &[Rotation3<f64>]) -> Result<(), EstimateEr
     }
     for (index, (ai, bi)) in a.iter().zip(b).enumerate() {
         if !(is_rotation(ai) && is_rotation(bi)) {
-            return Err(EstimateError::InvalidBearing { index });
+            return Err(EstimateError::InvalidRotation { index });
         }
     }
     Ok(())
@@ -638,11 +638,11 @@ mod tests {
         b[3] = Rotation3::from_matrix_unchecked(nan);
         assert_eq!(
             calibrate_rotation(&a, &b),
-            Err(EstimateError::InvalidBearing { index: 3 })
+            Err(EstimateError::InvalidRotation { index: 3 })
         );
         assert_eq!(
             refine_hand_eye_rotation(&a, &b, &x),
-            Err(EstimateError::InvalidBearing { index: 3 })
+            Err(EstimateError::InvalidRotation { index: 3 })
         );
         b[3] = Rotation3::from_matrix_unchecked(Matrix3::identity() * 2.0);
         assert!(hand_eye_rotation_park_martin(&a, &b).is_err());

@@ -55,7 +55,7 @@
 //! (never `b / b_z`) the formula is homogeneous, so `z < 0` does not change
 //! the numbers, only the (lost) image-plane meaning. The damage is the side
 //! camera's, as predicted above. Test
-//! `ransac::tests::angular_error_beats_paper_error_on_sideways_bearings`
+//! `ransac_central::tests::angular_error_beats_paper_error_on_sideways_bearings`
 //! checks it on random scenes.
 //!
 //! # Threshold convention
@@ -432,14 +432,7 @@ pub(crate) mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
 
-    pub(crate) fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    pub(crate) use crate::geometry::test_support::unit;
 
     fn random_pose(rng: &mut ChaCha8Rng) -> RelPose {
         RelPose {

@@ -183,14 +183,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
 
-    fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    use crate::geometry::test_support::unit;
 
     fn random_pose(rng: &mut ChaCha8Rng, max_angle_deg: f64) -> RelPose {
         let angle = rng.gen_range(0.0..max_angle_deg).to_radians();

@@ -79,10 +79,17 @@ pub enum EstimateError {
     TooFewPoints { got: usize, need: usize },
     #[error("correspondence {index} is not finite or has zero length")]
     InvalidBearing { index: usize },
+    #[error("rotation {index} is not finite or not orthonormal with determinant +1")]
+    InvalidRotation { index: usize },
     #[error("bearing slices differ in length: {len_1} vs {len_2}")]
     LengthMismatch { len_1: usize, len_2: usize },
     #[error("degenerate configuration: {0}")]
     Degenerate(&'static str),
+    #[error("option `{field}` out of range: {reason}")]
+    InvalidOption {
+        field: &'static str,
+        reason: &'static str,
+    },
     #[error("no consensus: best model has {inliers} inliers, need {need}")]
     NoConsensus { inliers: usize, need: usize },
 }
@@ -100,10 +107,16 @@ pub mod epipolar_error;
 pub mod essential;
 pub mod gen_relpose_17pt;
 pub mod ransac;
+pub mod ransac_central;
+pub mod ransac_generalized;
+pub mod ray_pairs;
 pub mod refine_central;
 pub mod refine_generalized;
 pub mod relpose_5pt;
 pub mod relpose_gyro;
 pub mod rig_motion;
+pub mod robust_loss;
 pub mod scale;
+#[cfg(test)]
+pub(crate) mod test_support;
 pub mod triangulate;

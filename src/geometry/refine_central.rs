@@ -46,55 +46,10 @@
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
 use crate::geometry::epipolar_error::EpipolarError;
+use crate::geometry::robust_loss::RobustLoss;
 #[cfg(doc)]
 use crate::geometry::epipolar_error::{angular_error_sq, paper_geometric_error_sq};
 use crate::geometry::{EstimateError, RelPose};
-
-/// Robust loss on a correspondence's squared error `s` (radians^2); the
-/// scale is in radians (compare with the RANSAC threshold).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub enum RobustLoss {
-    /// `rho(s) = s` (least squares).
-    #[default]
-    Trivial,
-    /// `rho(s) = s` for `s <= k^2`, else `2 k sqrt(s) - k^2`.
-    Huber { scale_rad: f64 },
-    /// `rho(s) = k^2 ln(1 + s / k^2)`.
-    Cauchy { scale_rad: f64 },
-}
-
-impl RobustLoss {
-    /// `(rho(s), rho'(s))`.
-    #[inline]
-    pub fn evaluate(&self, s: f64) -> (f64, f64) {
-        match *self {
-            RobustLoss::Trivial => (s, 1.0),
-            RobustLoss::Huber { scale_rad } => {
-                let k2 = scale_rad * scale_rad;
-                if s <= k2 {
-                    (s, 1.0)
-                } else {
-                    let r = s.sqrt();
-                    (2.0 * scale_rad * r - k2, scale_rad / r)
-                }
-            }
-            RobustLoss::Cauchy { scale_rad } => {
-                let k2 = scale_rad * scale_rad;
-                let u = s / k2;
-                (k2 * u.ln_1p(), 1.0 / (1.0 + u))
-            }
-        }
-    }
-
-    fn is_valid(&self) -> bool {
-        match *self {
-            RobustLoss::Trivial => true,
-            RobustLoss::Huber { scale_rad } | RobustLoss::Cauchy { scale_rad } => {
-                scale_rad.is_finite() && scale_rad > 0.0
-            }
-        }
-    }
-}
 
 /// Options of [`refine_central`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -164,6 +119,26 @@ pub fn tangent_basis(t: &Vector3<f64>) -> Matrix3x2<f64> {
     let u = t.cross(&axis).normalize();
     let v = t.cross(&u);
     Matrix3x2::from_columns(&[u, v])
+}
+
+/// The information `I` over `(d_rot, d_t)` of a pose with unit translation
+/// `t`, expressed at the same rotation with the reversed translation `-t`.
+///
+/// Both poses have the same cost (every epipolar residual only changes
+/// sign), and a step `d` at `t` moves `-t` by `-B(t) d = B(-t) M d` with
+/// `M = -B(-t)^T B(t)` (2x2 orthogonal: both bases span the plane normal to
+/// `t`; for [`tangent_basis`] `M = diag(1, -1)`). With `T = diag(I_3, M)`
+/// the information at `-t` is `T I T^T`: the cross terms between the
+/// rotation and the second direction component, and between the two
+/// direction components, change sign.
+pub fn information_at_reversed_translation(
+    information: &SMatrix<f64, 5, 5>,
+    t: &Vector3<f64>,
+) -> SMatrix<f64, 5, 5> {
+    let m = -tangent_basis(&-t).transpose() * tangent_basis(t);
+    let mut tr = SMatrix::<f64, 5, 5>::identity();
+    tr.fixed_view_mut::<2, 2>(3, 3).copy_from(&m);
+    tr * information * tr.transpose()
 }
 
 /// Accumulated normal equations at one pose.
@@ -761,14 +736,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
 
-    fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    use crate::geometry::test_support::unit;
 
     /// Tangent-plane noise of `sigma` radians per axis.
     fn perturb(rng: &mut ChaCha8Rng, b: &Vector3<f64>, sigma: f64) -> Vector3<f64> {
@@ -807,6 +775,45 @@ mod tests {
         RelPose {
             rotation: Rotation3::from_scaled_axis(unit(rng) * s) * pose.rotation,
             translation: (pose.translation + unit(rng) * s).normalize(),
+        }
+    }
+
+    /// The information of a pose carried over to the reversed translation
+    /// equals the information computed at the reversed pose, for both
+    /// errors; the one of the unreversed pose does not (the rotation /
+    /// direction cross terms change sign).
+    #[test]
+    fn information_follows_a_reversed_translation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let (pose, b_1, b_2) = scene(&mut rng, 80, 2e-3);
+        let flipped = RelPose {
+            translation: -pose.translation,
+            ..pose
+        };
+        for error in [EpipolarError::Angular, EpipolarError::PaperGeometric] {
+            let opts = CentralRefineOptions {
+                error,
+                max_iterations: 0,
+                ..Default::default()
+            };
+            let at = |p: &RelPose| {
+                refine_central(p, &b_1, &b_2, None, &opts)
+                    .unwrap()
+                    .information()
+            };
+            let (info, info_flipped) = (at(&pose), at(&flipped));
+            let carried = information_at_reversed_translation(&info, &pose.translation);
+            let scale = info_flipped.amax();
+            assert!(
+                (carried - info_flipped).amax() < 1e-9 * scale,
+                "{error:?}: {carried} vs {info_flipped}"
+            );
+            // The unconverted information is measurably wrong.
+            assert!((info - info_flipped).amax() > 1e-3 * scale, "{error:?}");
+            // Only the cross terms of the second direction component move.
+            for (i, j) in [(0, 4), (1, 4), (2, 4), (3, 4)] {
+                assert!((info[(i, j)] + info_flipped[(i, j)]).abs() < 1e-9 * scale);
+            }
         }
     }
 
@@ -868,7 +875,7 @@ mod tests {
         let pose = perturbed(&pose, &mut rng, 0.01);
         let basis = tangent_basis(&pose.translation);
         let mask: Vec<bool> = (0..100).map(|i| i % 4 != 0).collect();
-        for loss in [RobustLoss::Trivial, RobustLoss::Cauchy { scale_rad: 2e-3 }] {
+        for loss in [RobustLoss::Trivial, RobustLoss::Cauchy { scale: 2e-3 }] {
             let opts = CentralRefineOptions {
                 loss,
                 ..Default::default()
@@ -939,10 +946,10 @@ mod tests {
         let ls = refine_central(&init, &b_1, &b_2, None, &Default::default()).unwrap();
         for loss in [
             RobustLoss::Huber {
-                scale_rad: 2.0 * sigma,
+                scale: 2.0 * sigma,
             },
             RobustLoss::Cauchy {
-                scale_rad: 2.0 * sigma,
+                scale: 2.0 * sigma,
             },
         ] {
             let opts = CentralRefineOptions {
@@ -982,7 +989,7 @@ mod tests {
         let nan = vec![Vector3::new(f64::NAN, 0.0, 1.0); 20];
         assert!(refine_central(&truth, &nan, &b_2, None, &o).is_err());
         let bad = CentralRefineOptions {
-            loss: RobustLoss::Cauchy { scale_rad: -1.0 },
+            loss: RobustLoss::Cauchy { scale: -1.0 },
             ..o
         };
         assert!(refine_central(&truth, &b_1, &b_2, None, &bad).is_err());

@@ -65,7 +65,9 @@
 
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
-use crate::geometry::refine_central::{tangent_basis, RobustLoss};
+use crate::geometry::refine_central::tangent_basis;
+use crate::geometry::ray_pairs::RayPairs;
+use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{EstimateError, RelPose};
 
 /// Options of [`refine_generalized`].
@@ -159,13 +161,6 @@ pub(crate) fn generalized_residual(
     res.is_finite().then_some((res, j))
 }
 
-/// Validated per-correspondence camera centre (`None`: skip it).
-#[inline]
-fn centre_of(cam_idx: &[u8], centres: &[Vector3<f64>], i: usize) -> Option<Vector3<f64>> {
-    let c = centres.get(usize::from(*cam_idx.get(i)?))?;
-    c.iter().all(|v| v.is_finite()).then_some(*c)
-}
-
 #[inline]
 fn used(mask: Option<&[bool]>, i: usize) -> bool {
     mask.is_none_or(|m| m.get(i).copied().unwrap_or(false))
@@ -177,10 +172,7 @@ fn used(mask: Option<&[bool]>, i: usize) -> bool {
 pub fn translation_given_rotation(
     rotation: &Rotation3<f64>,
     t_dir: &Vector3<f64>,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: Option<&[bool]>,
 ) -> Option<Vector3<f64>> {
     let r = rotation.matrix();
@@ -193,11 +185,11 @@ pub fn translation_given_rotation(
     let mut a_mat = Matrix3::zeros();
     let mut rhs = Vector3::zeros();
     let mut n = 0;
-    for (i, (b1, b2)) in b_1.iter().zip(b_2).enumerate() {
+    for (i, (b1, b2)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
         if !used(mask, i) {
             continue;
         }
-        let Some(c) = centre_of(cam_idx, centres_rig, i) else {
+        let Some(c) = rays.centre(i) else {
             continue;
         };
         let p = r * b1;
@@ -227,23 +219,19 @@ pub fn translation_given_rotation(
 
 /// Scale `s` of `t = s d` for a fixed direction `d` and rotation, by linear
 /// least squares in the inverse scale (module doc). `None` if undetermined.
-#[allow(clippy::too_many_arguments)]
 pub fn scale_given_direction(
     rotation: &Rotation3<f64>,
     d: &Vector3<f64>,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: Option<&[bool]>,
 ) -> Option<f64> {
     let r = rotation.matrix();
     let (mut num, mut den) = (0.0, 0.0);
-    for (i, (b1, b2)) in b_1.iter().zip(b_2).enumerate() {
+    for (i, (b1, b2)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
         if !used(mask, i) {
             continue;
         }
-        let Some(c) = centre_of(cam_idx, centres_rig, i) else {
+        let Some(c) = rays.centre(i) else {
             continue;
         };
         let p = r * b1;
@@ -271,14 +259,10 @@ struct Normal {
 
 /// Normal equations over `(d_rot, d_dir (2), d_log_scale)` with
 /// `t = s d`: `dt/d_dir = s B`, `dt/d_log_scale = t`.
-#[allow(clippy::too_many_arguments)]
 fn accumulate(
     pose: &RelPose,
     basis: &Matrix3x2<f64>,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: Option<&[bool]>,
     loss: &RobustLoss,
 ) -> Normal {
@@ -292,11 +276,11 @@ fn accumulate(
         h: SMatrix::zeros(),
         g: SVector::zeros(),
     };
-    for (i, (p, q)) in b_1.iter().zip(b_2).enumerate() {
+    for (i, (p, q)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
         if !used(mask, i) {
             continue;
         }
-        let Some(c) = centre_of(cam_idx, centres, i) else {
+        let Some(c) = rays.centre(i) else {
             continue;
         };
         let Some((res, jc)) = generalized_residual(r, t, p, &c, q, &c) else {
@@ -326,9 +310,8 @@ fn accumulate(
     out
 }
 
-/// Refines `pose0` with the true camera offsets: `cam_idx[i]` indexes
-/// `centres_rig` for correspondence `i` (seen by that camera in both frame
-/// sets). `inliers` selects the correspondences (`None` = all); ones with an
+/// Refines `pose0` with the true camera offsets of `rays` (correspondence
+/// `i` seen by camera `cam_idx[i]` in both frame sets). `inliers` selects the correspondences (`None` = all); ones with an
 /// out-of-range camera index or a non-finite residual are skipped.
 ///
 /// The translation is parameterised as `t = s d`, `d` on the unit sphere
@@ -339,38 +322,15 @@ fn accumulate(
 /// `opts.init_translation`, `s` is first [`scale_given_direction`] along
 /// `d = pose0.translation / |pose0.translation|`.
 ///
-/// Errors: length mismatch (bearings or camera indices), zero or non-finite
-/// initial translation, fewer than 6 usable correspondences, invalid loss
+/// Errors: zero or non-finite initial translation, fewer than 6 usable correspondences, invalid loss
 /// scale.
-#[allow(clippy::too_many_arguments)]
 pub fn refine_generalized(
     pose0: &RelPose,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     inliers: Option<&[bool]>,
     opts: &GeneralizedRefineOptions,
 ) -> Result<GeneralizedEstimate, EstimateError> {
-    if b_1.len() != b_2.len() {
-        return Err(EstimateError::LengthMismatch {
-            len_1: b_1.len(),
-            len_2: b_2.len(),
-        });
-    }
-    if cam_idx.len() != b_1.len() {
-        return Err(EstimateError::LengthMismatch {
-            len_1: b_1.len(),
-            len_2: cam_idx.len(),
-        });
-    }
-    let loss_ok = match opts.loss {
-        RobustLoss::Trivial => true,
-        RobustLoss::Huber { scale_rad } | RobustLoss::Cauchy { scale_rad } => {
-            scale_rad.is_finite() && scale_rad > 0.0
-        }
-    };
-    if !loss_ok {
+    if !opts.loss.is_valid() {
         return Err(EstimateError::Degenerate(
             "robust loss scale must be positive",
         ));
@@ -384,15 +344,7 @@ pub fn refine_generalized(
     let dir = pose0.translation / tn;
     let mut scale = tn;
     if opts.init_translation {
-        if let Some(s) = scale_given_direction(
-            &pose0.rotation,
-            &dir,
-            b_1,
-            b_2,
-            cam_idx,
-            centres_rig,
-            inliers,
-        ) {
+        if let Some(s) = scale_given_direction(&pose0.rotation, &dir, rays, inliers) {
             scale = s;
         }
     }
@@ -402,7 +354,7 @@ pub fn refine_generalized(
     };
     let loss = &opts.loss;
     let mut basis = tangent_basis(&dir);
-    let mut cur = accumulate(&pose, &basis, b_1, b_2, cam_idx, centres_rig, inliers, loss);
+    let mut cur = accumulate(&pose, &basis, rays, inliers, loss);
     if cur.num_used < 6 {
         return Err(EstimateError::TooFewPoints {
             got: cur.num_used,
@@ -439,16 +391,7 @@ pub fn refine_generalized(
             translation: d_new * s_new,
         };
         let cand_basis = tangent_basis(&d_new);
-        let next = accumulate(
-            &cand,
-            &cand_basis,
-            b_1,
-            b_2,
-            cam_idx,
-            centres_rig,
-            inliers,
-            loss,
-        );
+        let next = accumulate(&cand, &cand_basis, rays, inliers, loss);
         if next.num_used >= 6 && next.cost < cur.cost {
             let converged = cur.cost - next.cost <= opts.function_tolerance * cur.cost
                 || delta.norm() <= opts.step_tolerance;
@@ -505,14 +448,7 @@ pub(crate) mod tests {
         (2.0 * d.min(1.0).asin()).to_degrees()
     }
 
-    pub(crate) fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    pub(crate) use crate::geometry::test_support::unit;
 
     pub(crate) fn tangent_noise(
         rng: &mut ChaCha8Rng,
@@ -544,6 +480,12 @@ pub(crate) mod tests {
         pub b_2: Vec<Vector3<f64>>,
         pub cam: Vec<u8>,
         pub centres: Vec<Vector3<f64>>,
+    }
+
+    impl GenScene {
+        pub(crate) fn rays(&self) -> RayPairs<'_> {
+            RayPairs::new(&self.b_1, &self.b_2, &self.cam, &self.centres).unwrap()
+        }
     }
 
     pub(crate) fn gen_scene(
@@ -649,10 +591,7 @@ pub(crate) mod tests {
             let t = translation_given_rotation(
                 &truth.rotation,
                 &truth.translation.normalize(),
-                &s.b_1,
-                &s.b_2,
-                &s.cam,
-                &s.centres,
+                &s.rays(),
                 None,
             )
             .unwrap();
@@ -677,10 +616,7 @@ pub(crate) mod tests {
             };
             let out = refine_generalized(
                 &start,
-                &s.b_1,
-                &s.b_2,
-                &s.cam,
-                &s.centres,
+                &s.rays(),
                 None,
                 &Default::default(),
             )
@@ -710,10 +646,7 @@ pub(crate) mod tests {
             };
             let out = refine_generalized(
                 &start,
-                &s.b_1,
-                &s.b_2,
-                &s.cam,
-                &s.centres,
+                &s.rays(),
                 None,
                 &Default::default(),
             )
@@ -735,7 +668,8 @@ pub(crate) mod tests {
         let s = gen_scene(&mut rng, 10, 0.0, truth);
         let o = GeneralizedRefineOptions::default();
         let r = |b_1: &[Vector3<f64>], cam: &[u8], mask: Option<&[bool]>| {
-            refine_generalized(&truth, b_1, &s.b_2, cam, &s.centres, mask, &o)
+            RayPairs::new(b_1, &s.b_2, cam, &s.centres)
+                .and_then(|rays| refine_generalized(&truth, &rays, mask, &o))
         };
         assert!(matches!(
             r(&s.b_1[..9], &s.cam, None),
@@ -763,7 +697,7 @@ pub(crate) mod tests {
             ..truth
         };
         assert!(
-            refine_generalized(&nan_pose, &s.b_1, &s.b_2, &s.cam, &s.centres, None, &o).is_err()
+            refine_generalized(&nan_pose, &s.rays(), None, &o).is_err()
         );
     }
 }

@@ -8,6 +8,7 @@ use nalgebra::{SMatrix, Vector3};
 use crate::config::{ErrorKind, EstimatorConfig, RefineKind, Rig};
 use crate::geometry::epipolar_error::{generalized_error_sq, threshold_sq, EpipolarError};
 use crate::geometry::ransac::{CentralRelposeEstimator, RansacOptions};
+use crate::geometry::ray_pairs::RayPairs;
 use crate::geometry::refine_generalized::{
     refine_generalized, GeneralizedEstimate, GeneralizedRefineOptions,
 };
@@ -30,6 +31,25 @@ pub struct RigMotion {
 /// Re-classification rounds of the generalized refinement.
 pub const GENERALIZED_ROUNDS: usize = 2;
 
+/// The RANSAC options of `[estimator]` for `rig` (the pixel threshold
+/// converted with the rig's mean focal length); the config validation runs
+/// [`RansacOptions::validate`] on them.
+pub fn ransac_options(cfg: &EstimatorConfig, rig: &Rig) -> RansacOptions {
+    RansacOptions {
+        threshold_rad: cfg.ransac_threshold_px / rig.mean_focal_px(),
+        error: match cfg.error {
+            ErrorKind::Angular => EpipolarError::Angular,
+            ErrorKind::PaperGeometric => EpipolarError::PaperGeometric,
+        },
+        confidence: cfg.ransac_confidence,
+        min_iterations: cfg.ransac_min_iterations as usize,
+        max_iterations: cfg.ransac_max_iterations as usize,
+        min_inliers: cfg.min_inliers as usize,
+        seed: cfg.seed,
+        ..RansacOptions::default()
+    }
+}
+
 /// The configured estimator.
 pub struct RigMotionEstimator {
     central: CentralRelposeEstimator,
@@ -41,20 +61,11 @@ pub struct RigMotionEstimator {
 }
 
 impl RigMotionEstimator {
+    /// Options out of range make every estimate fail with
+    /// `EstimateError::InvalidOption` (see [`ransac_options`]; the config
+    /// validation rejects them first, naming the key).
     pub fn new(cfg: &EstimatorConfig, rig: &Rig) -> Self {
-        let opts = RansacOptions {
-            threshold_rad: cfg.ransac_threshold_px / rig.mean_focal_px(),
-            error: match cfg.error {
-                ErrorKind::Angular => EpipolarError::Angular,
-                ErrorKind::PaperGeometric => EpipolarError::PaperGeometric,
-            },
-            confidence: cfg.ransac_confidence,
-            min_iterations: cfg.ransac_min_iterations as usize,
-            max_iterations: cfg.ransac_max_iterations as usize,
-            min_inliers: cfg.min_inliers as usize,
-            seed: cfg.seed,
-            ..RansacOptions::default()
-        };
+        let opts = ransac_options(cfg, rig);
         // The refinement is pointless when every camera sits at the centre.
         let offsets = rig.cameras.iter().any(|c| c.t_rig_cam.norm() > 1e-6);
         Self {
@@ -87,6 +98,7 @@ impl RigMotionEstimator {
         cam: &[u8],
     ) -> Result<RigMotion, EstimateError> {
         self.mask.clear();
+        let rays = RayPairs::new(b_1, b_2, cam, &self.centres_rig)?;
         let est = self.central.estimate(b_1, b_2)?;
         self.mask.extend_from_slice(self.central.inliers());
         let mut motion = RigMotion {
@@ -100,10 +112,7 @@ impl RigMotionEstimator {
             let mut mask = std::mem::take(&mut self.mask);
             let refined = refine_generalized_reclassify(
                 &est.pose,
-                b_1,
-                b_2,
-                cam,
-                &self.centres_rig,
+                &rays,
                 &mut mask,
                 self.threshold_rad,
                 GENERALIZED_ROUNDS,
@@ -141,20 +150,16 @@ impl RigMotionEstimator {
 /// its inliers under the sphere model, whose bias grows as d_r/T falls; the
 /// generalized model has no such bias, so its own inlier set is better.
 /// `mask` is updated in place to the final inliers.
-#[allow(clippy::too_many_arguments)]
 pub fn refine_generalized_reclassify(
     pose0: &RelPose,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: &mut [bool],
     threshold_rad: f64,
     rounds: usize,
     opts: &GeneralizedRefineOptions,
 ) -> Result<GeneralizedEstimate, EstimateError> {
     let thr_sq = threshold_sq(threshold_rad);
-    let mut est = refine_generalized(pose0, b_1, b_2, cam, centres_rig, Some(mask), opts)?;
+    let mut est = refine_generalized(pose0, rays, Some(mask), opts)?;
     let later = GeneralizedRefineOptions {
         init_translation: false,
         ..*opts
@@ -166,11 +171,11 @@ pub fn refine_generalized_reclassify(
         let round_thr_sq = thr_sq * (1.0 + widen) * (1.0 + widen);
         let mut changed = 0usize;
         let mut count = 0usize;
-        for i in 0..b_1.len() {
-            let Some(c) = centres_rig.get(usize::from(cam[i])) else {
+        for (i, (b_1, b_2)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
+            let Some(c) = rays.centres().get(usize::from(rays.cam_idx()[i])) else {
                 continue;
             };
-            let inlier = generalized_error_sq(&est.pose, &b_1[i], c, &b_2[i], c) <= round_thr_sq;
+            let inlier = generalized_error_sq(&est.pose, b_1, c, b_2, c) <= round_thr_sq;
             changed += usize::from(inlier != mask[i]);
             count += usize::from(inlier);
             mask[i] = inlier;
@@ -178,7 +183,7 @@ pub fn refine_generalized_reclassify(
         if (changed == 0 && widen == 0.0) || count < 6 {
             break;
         }
-        est = refine_generalized(&est.pose, b_1, b_2, cam, centres_rig, Some(mask), &later)?;
+        est = refine_generalized(&est.pose, rays, Some(mask), &later)?;
     }
     Ok(est)
 }

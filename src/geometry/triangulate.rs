@@ -92,14 +92,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
 
-    fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    use crate::geometry::test_support::unit;
 
     fn random_pose(rng: &mut ChaCha8Rng) -> RelPose {
         let angle = rng.gen_range(0.0..30.0_f64).to_radians();

@@ -83,7 +83,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Rig;
 use crate::geometry::ba::{
-    BaCamera, BaObservation, BaOptions, BaProblem, BaReport, BundleAdjuster, RobustLoss,
+    BaCamera, BaObservation, BaOptions, BaProblem, BaReport, BundleAdjuster, LossKind,
 };
 
 /// `[estimator.ba]`: sliding-window bundle adjustment and the motion-only
@@ -103,7 +103,7 @@ pub struct BaConfig {
     /// Levenberg-Marquardt iterations per solve.
     pub iterations: u32,
     /// Robust loss: `huber` or `cauchy`.
-    pub loss: RobustLoss,
+    pub loss: LossKind,
     /// Scale of the robust loss, pixels.
     pub loss_scale_px: f64,
     /// Observations with a larger reprojection error after a solve are
@@ -130,7 +130,7 @@ impl Default for BaConfig {
             fixed_keyframes: 2,
             distance_gauge: true,
             iterations: 10,
-            loss: RobustLoss::Huber,
+            loss: LossKind::Huber,
             loss_scale_px: 1.0,
             outlier_px: 3.0,
             refine_frames: true,

@@ -15,7 +15,8 @@
 //! C     = sum_o rho(|e_o|^2)
 //! ```
 //! through the camera's intrinsics and distortion (`pi_k` =
-//! [`CameraModel::project_with_jacobian`], analytic). `rho` is Huber
+//! [`CameraModel::project_with_jacobian`], analytic). `rho` (the shared
+//! `robust_loss`, scale `delta = loss_scale_px`) is Huber
 //! (`e^2` below `delta`, `2 delta |e| - delta^2` above) or Cauchy
 //! (`delta^2 ln(1 + e^2 / delta^2)`), minimised by iteratively reweighted
 //! least squares (weight `rho' = 1` / `delta / |e|`, resp.
@@ -41,7 +42,8 @@
 //! solved with nalgebra's Cholesky. Damping is Marquardt's
 //! (`diag *= 1 + lambda`, plus a tiny absolute floor so a point at
 //! infinity, whose depth the residuals do not see, keeps an invertible
-//! block). A step is kept only if it lowers the robust cost, else `lambda`
+//! block). The iterations are the shared Levenberg-Marquardt engine's
+//! (`lm`): a step is kept only if it lowers the robust cost, else `lambda`
 //! grows tenfold; non-finite steps are rejected the same way.
 //!
 //! # Gauge
@@ -90,6 +92,7 @@ use rand_distr::{Distribution, Normal};
 
 use super::camera::CameraModel;
 pub use crate::geometry::robust_loss::LossKind;
+use crate::geometry::lm::{self, LmProblem, LmSettings, LmStop, NonFiniteStep, StepSolve, StepTrial};
 use crate::geometry::robust_loss::RobustLoss;
 use crate::config::Rig;
 
@@ -538,109 +541,33 @@ impl BundleAdjuster {
         cost
     }
 
-    /// LM iterations; returns the accepted steps.
+    /// LM iterations (the `lm` engine, [`WindowLm`]); returns the accepted
+    /// steps.
     fn lm(&mut self, cams: &[BaCamera], problem: &BaProblem, fixed: usize, iterations: u32) -> u32 {
-        let n_poses = self.r.len();
-        let n_free = n_poses - fixed;
-        // With the offset scale, its unknown is the last one, index `ks`.
-        let ks = 6 * n_free;
-        let est_s = self.opts.estimate_offset_scale;
-        let mut lambda = 1e-4;
-        let mut accepted = 0u32;
-        let mut cost = self.linearise(cams, problem);
+        let cost = self.linearise(cams, problem);
         // Distance gauge: pose `fixed` keeps |c_fixed - c_0| (c = -R^T t;
         // the left rotation perturbation keeps c, so only dv moves it:
         // dc = -R^T dv). A stiff penalty on the radial part of dv keeps the
         // system regular, a projection after each step keeps it exact.
-        let centre = |r: &Rotation3<f64>, t: &Vector3<f64>| -(r.inverse() * t);
         let gauge = self.gauge(fixed);
-        let mut tries = 0u32;
-        while tries < iterations {
-            tries += 1;
-            // Reduced camera system.
-            self.reduce(problem, fixed, lambda, gauge);
-            let s = std::mem::replace(&mut self.s, DMatrix::zeros(0, 0));
-            let chol = s.clone().cholesky();
-            self.s = s;
-            let Some(chol) = chol else {
-                lambda *= 10.0;
-                continue;
-            };
-            let dp = chol.solve(&self.rhs);
-            if !dp.iter().all(|v| v.is_finite()) {
-                lambda *= 10.0;
-                continue;
-            }
-            // Trial values.
-            self.r_try.clone_from(&self.r);
-            self.t_try.clone_from(&self.t);
-            self.x_try.clone_from(&self.x);
-            let ds = if est_s { dp[ks] } else { 0.0 };
-            self.scale_try = self.scale + ds;
-            for p in fixed..n_poses {
-                let d = dp.fixed_rows::<6>(6 * (p - fixed));
-                let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
-                self.r_try[p] = rot * self.r[p];
-                self.t_try[p] = rot * self.t[p] + Vector3::new(d[3], d[4], d[5]);
-            }
-            if let Some((c0, dist)) = gauge {
-                let p = fixed;
-                let c = centre(&self.r_try[p], &self.t_try[p]) - c0;
-                let n = c.norm();
-                if dist > 1e-9 && n > 1e-9 {
-                    let c = c0 + c * (dist / n);
-                    self.t_try[p] = -(self.r_try[p] * c);
-                }
-            }
-            // A factor on lengths stays positive.
-            let mut step_ok = self.scale_try > 0.0;
-            for l in 0..self.x.len() {
-                if self.n_obs[l] < 2 {
-                    continue;
-                }
-                let mut rhs = -self.g_l[l] - self.w_sl[l] * ds;
-                let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
-                for ii in a..b {
-                    let i = self.order[ii] as usize;
-                    let pi = problem.observations[i].pose as usize;
-                    if !self.used[i] || pi < fixed {
-                        continue;
-                    }
-                    let d = dp.fixed_rows::<6>(6 * (pi - fixed));
-                    rhs -= self.w[i].transpose() * d;
-                }
-                let dl = self.v_inv[l] * rhs;
-                if !dl.iter().all(|v| v.is_finite()) {
-                    step_ok = false;
-                    break;
-                }
-                self.x_try[l] = self.x[l] + dl;
-            }
-            let new_cost = if step_ok {
-                self.cost_try(cams, problem)
-            } else {
-                f64::INFINITY
-            };
-            if new_cost < cost {
-                std::mem::swap(&mut self.r, &mut self.r_try);
-                std::mem::swap(&mut self.t, &mut self.t_try);
-                std::mem::swap(&mut self.x, &mut self.x_try);
-                self.scale = self.scale_try;
-                accepted += 1;
-                let rel = (cost - new_cost) / cost.max(1e-300);
-                lambda = (lambda * 0.1).max(1e-9);
-                cost = self.linearise(cams, problem);
-                if rel < 1e-8 || dp.norm() < 1e-12 {
-                    break;
-                }
-            } else {
-                lambda *= 10.0;
-                if lambda > 1e8 {
-                    break;
-                }
-            }
-        }
-        accepted
+        let mut window = WindowLm {
+            ba: self,
+            cams,
+            problem,
+            fixed,
+            gauge,
+            cost,
+            dp: DVector::zeros(0),
+        };
+        let settings = LmSettings {
+            max_tries: iterations,
+            initial_lambda: 1e-4,
+            min_lambda: 1e-9,
+            max_lambda: 1e8,
+            stop_on_singular: false,
+            non_finite: NonFiniteStep::Reject,
+        };
+        lm::minimize(&mut window, &settings).accepted
     }
 
     /// The reduced camera system `S dp = rhs` (module doc) at the current
@@ -819,6 +746,121 @@ pub fn reprojection_error2(
     Some((px - o.pixel).norm_squared())
 }
 
+/// Camera centre `c = -R^T t` of a pose `(R, t)` (`T_rig_ref`).
+fn pose_centre(r: &Rotation3<f64>, t: &Vector3<f64>) -> Vector3<f64> {
+    -(r.inverse() * t)
+}
+
+/// The window solve as an [`LmProblem`]: the adjuster holds the estimate,
+/// its linearisation and the trial buffers; `dp` is the last solved
+/// reduced-camera step.
+struct WindowLm<'a> {
+    ba: &'a mut BundleAdjuster,
+    cams: &'a [BaCamera],
+    problem: &'a BaProblem,
+    fixed: usize,
+    gauge: Option<(Vector3<f64>, f64)>,
+    /// Robust cost at the current estimate.
+    cost: f64,
+    dp: DVector<f64>,
+}
+
+impl LmProblem for WindowLm<'_> {
+    /// The damped reduced camera system (`BundleAdjuster::reduce`, module
+    /// doc), by Cholesky.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let ba = &mut *self.ba;
+        ba.reduce(self.problem, self.fixed, lambda, self.gauge);
+        let s = std::mem::replace(&mut ba.s, DMatrix::zeros(0, 0));
+        let chol = s.clone().cholesky();
+        ba.s = s;
+        let Some(chol) = chol else {
+            return StepSolve::Singular;
+        };
+        let dp = chol.solve(&ba.rhs);
+        if !dp.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.dp = dp;
+        StepSolve::Solved
+    }
+
+    /// Back-substitutes the points, applies the step (with the distance
+    /// gauge's projection), accepted when the robust cost falls; converged
+    /// when the relative decrease is below 1e-8 or the step below 1e-12.
+    fn try_step(&mut self) -> StepTrial {
+        let ba = &mut *self.ba;
+        let (problem, fixed, dp) = (self.problem, self.fixed, &self.dp);
+        let n_poses = ba.r.len();
+        let n_free = n_poses - fixed;
+        // With the offset scale, its unknown is the last one, index `ks`.
+        let ks = 6 * n_free;
+        let est_s = ba.opts.estimate_offset_scale;
+        // Trial values.
+        ba.r_try.clone_from(&ba.r);
+        ba.t_try.clone_from(&ba.t);
+        ba.x_try.clone_from(&ba.x);
+        let ds = if est_s { dp[ks] } else { 0.0 };
+        ba.scale_try = ba.scale + ds;
+        for p in fixed..n_poses {
+            let d = dp.fixed_rows::<6>(6 * (p - fixed));
+            let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
+            ba.r_try[p] = rot * ba.r[p];
+            ba.t_try[p] = rot * ba.t[p] + Vector3::new(d[3], d[4], d[5]);
+        }
+        if let Some((c0, dist)) = self.gauge {
+            let p = fixed;
+            let c = pose_centre(&ba.r_try[p], &ba.t_try[p]) - c0;
+            let n = c.norm();
+            if dist > 1e-9 && n > 1e-9 {
+                let c = c0 + c * (dist / n);
+                ba.t_try[p] = -(ba.r_try[p] * c);
+            }
+        }
+        // A factor on lengths stays positive.
+        let mut step_ok = ba.scale_try > 0.0;
+        for l in 0..ba.x.len() {
+            if ba.n_obs[l] < 2 {
+                continue;
+            }
+            let mut rhs = -ba.g_l[l] - ba.w_sl[l] * ds;
+            let (a, b) = (ba.start[l] as usize, ba.start[l + 1] as usize);
+            for ii in a..b {
+                let i = ba.order[ii] as usize;
+                let pi = problem.observations[i].pose as usize;
+                if !ba.used[i] || pi < fixed {
+                    continue;
+                }
+                let d = dp.fixed_rows::<6>(6 * (pi - fixed));
+                rhs -= ba.w[i].transpose() * d;
+            }
+            let dl = ba.v_inv[l] * rhs;
+            if !dl.iter().all(|v| v.is_finite()) {
+                step_ok = false;
+                break;
+            }
+            ba.x_try[l] = ba.x[l] + dl;
+        }
+        let new_cost = if step_ok {
+            ba.cost_try(self.cams, problem)
+        } else {
+            f64::INFINITY
+        };
+        if !(new_cost < self.cost) {
+            return StepTrial::Rejected;
+        }
+        std::mem::swap(&mut ba.r, &mut ba.r_try);
+        std::mem::swap(&mut ba.t, &mut ba.t_try);
+        std::mem::swap(&mut ba.x, &mut ba.x_try);
+        ba.scale = ba.scale_try;
+        let rel = (self.cost - new_cost) / self.cost.max(1e-300);
+        self.cost = ba.linearise(self.cams, problem);
+        StepTrial::Accepted {
+            converged: rel < 1e-8 || dp.norm() < 1e-12,
+        }
+    }
+}
+
 /// One observation for [`refine_pose`]: a known point (in the reference
 /// frame the pose maps from) seen by `camera` at `pixel`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -839,6 +881,73 @@ pub struct PoseRefinement {
     pub inliers: usize,
 }
 
+/// `(cost, n, sum e^2, H, g)` of [`refine_pose`]'s cost at a pose.
+type PoseEval = (f64, usize, f64, Matrix6<f64>, Vector6<f64>);
+
+/// The motion-only refinement as an [`LmProblem`]; `eval(r, t, gate, jac)`
+/// is its cost (with `H` and `g` when `jac`).
+struct PoseLm<'a, F> {
+    eval: &'a F,
+    r: Rotation3<f64>,
+    t: Vector3<f64>,
+    /// Errors above the outlier limit are dropped (from the third try on,
+    /// once the pose has settled).
+    gate: bool,
+    cost: f64,
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    step: Vector6<f64>,
+}
+
+impl<F> LmProblem for PoseLm<'_, F>
+where
+    F: Fn(&Rotation3<f64>, &Vector3<f64>, bool, bool) -> PoseEval,
+{
+    fn begin_try(&mut self, index: u32) {
+        if index == 2 && !self.gate {
+            // Gate the outliers once the pose has settled.
+            self.gate = true;
+            (self.cost, _, _, self.h, self.g) = (self.eval)(&self.r, &self.t, true, true);
+        }
+    }
+
+    /// Marquardt damping `lambda H_kk + 1e-12` on the diagonal.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let mut hd = self.h;
+        for d in 0..6 {
+            hd[(d, d)] += lambda * hd[(d, d)] + 1e-12;
+        }
+        let Some(ch) = hd.cholesky() else {
+            return StepSolve::Singular;
+        };
+        let d = ch.solve(&-self.g);
+        if !d.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.step = d;
+        StepSolve::Solved
+    }
+
+    /// Accepted when the cost falls with at least
+    /// [`MIN_POSE_OBSERVATIONS`] left; converged (once gated) when the
+    /// relative decrease is below 1e-10.
+    fn try_step(&mut self) -> StepTrial {
+        let d = &self.step;
+        let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
+        let r_new = rot * self.r;
+        let t_new = rot * self.t + Vector3::new(d[3], d[4], d[5]);
+        let (c_new, n_new, _, h_new, g_new) = (self.eval)(&r_new, &t_new, self.gate, true);
+        if !(c_new < self.cost && n_new >= MIN_POSE_OBSERVATIONS) {
+            return StepTrial::Rejected;
+        }
+        let rel = (self.cost - c_new) / self.cost.max(1e-300);
+        (self.r, self.t, self.cost, self.h, self.g) = (r_new, t_new, c_new, h_new, g_new);
+        StepTrial::Accepted {
+            converged: rel < 1e-10 && self.gate,
+        }
+    }
+}
+
 /// Fewest inliers [`refine_pose`] accepts.
 pub const MIN_POSE_OBSERVATIONS: usize = 12;
 
@@ -856,8 +965,8 @@ pub fn refine_pose(
 ) -> Option<PoseRefinement> {
     let loss: RobustLoss = opts.loss.with_scale(opts.loss_scale_px);
     let limit2 = opts.outlier_px * opts.outlier_px;
-    let mut r = t_rig_ref.rotation.to_rotation_matrix();
-    let mut t = t_rig_ref.translation.vector;
+    let r = t_rig_ref.rotation.to_rotation_matrix();
+    let t = t_rig_ref.translation.vector;
     // cost, H, g at (r, t); `gate`: drop errors above the outlier limit.
     let eval = |r: &Rotation3<f64>, t: &Vector3<f64>, gate: bool, jac: bool| {
         let (mut h, mut g) = (Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
@@ -895,46 +1004,29 @@ pub fn refine_pose(
         return None;
     }
     let initial_rms_px = (sq0 / n0 as f64).sqrt();
-    let mut lambda = 1e-4;
-    let iterations = opts.iterations.max(1) * 2;
-    let mut gate = false;
-    let (mut cost, _, _, mut h, mut g) = eval(&r, &t, gate, true);
-    for it in 0..iterations {
-        if it == 2 && !gate {
-            // Gate the outliers once the pose has settled.
-            gate = true;
-            (cost, _, _, h, g) = eval(&r, &t, gate, true);
-        }
-        let mut hd = h;
-        for d in 0..6 {
-            hd[(d, d)] += lambda * hd[(d, d)] + 1e-12;
-        }
-        let Some(ch) = hd.cholesky() else {
-            lambda *= 10.0;
-            continue;
-        };
-        let d = ch.solve(&-g);
-        if !d.iter().all(|v| v.is_finite()) {
-            return None;
-        }
-        let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
-        let r_new = rot * r;
-        let t_new = rot * t + Vector3::new(d[3], d[4], d[5]);
-        let (c_new, n_new, _, h_new, g_new) = eval(&r_new, &t_new, gate, true);
-        if c_new < cost && n_new >= MIN_POSE_OBSERVATIONS {
-            let rel = (cost - c_new) / cost.max(1e-300);
-            (r, t, cost, h, g) = (r_new, t_new, c_new, h_new, g_new);
-            lambda = (lambda * 0.1).max(1e-9);
-            if rel < 1e-10 && gate {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e8 {
-                break;
-            }
-        }
+    let (cost, _, _, h, g) = eval(&r, &t, false, true);
+    let mut pose_lm = PoseLm {
+        eval: &eval,
+        r,
+        t,
+        gate: false,
+        cost,
+        h,
+        g,
+        step: Vector6::zeros(),
+    };
+    let settings = LmSettings {
+        max_tries: opts.iterations.max(1) * 2,
+        initial_lambda: 1e-4,
+        min_lambda: 1e-9,
+        max_lambda: 1e8,
+        stop_on_singular: false,
+        non_finite: NonFiniteStep::Stop,
+    };
+    if lm::minimize(&mut pose_lm, &settings).stop == LmStop::NonFiniteStep {
+        return None;
     }
+    let (r, t) = (pose_lm.r, pose_lm.t);
     let (_, n, sq, _, _) = eval(&r, &t, true, false);
     if n < MIN_POSE_OBSERVATIONS {
         return None;

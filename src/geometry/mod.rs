@@ -106,6 +106,7 @@ pub mod camera;
 pub mod epipolar_error;
 pub mod essential;
 pub mod gen_relpose_17pt;
+pub mod lm;
 pub mod ransac;
 pub mod ransac_central;
 pub mod ransac_generalized;

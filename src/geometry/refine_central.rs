@@ -34,7 +34,8 @@
 //! [`RobustLoss`]); iteratively reweighted Gauss-Newton with weights
 //! `rho'(s)`: `H = sum rho' J^T J`, `g = sum rho' J^T r`, step
 //! `(H + lambda diag(H)) delta = -g`, accepted when the robust cost
-//! decreases. The information matrix is `H / sigma^2` at the optimum, with
+//! decreases (the shared engine `lm`, settings [`lm_settings`]; the loss is
+//! `robust_loss`). The information matrix is `H / sigma^2` at the optimum, with
 //! `sigma^2 = sum s / (N - 5)` the residual variance (`N` residuals).
 //!
 //! Hand-written: a 5x5 problem with analytic Jacobians, run several times
@@ -46,6 +47,7 @@
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
 use crate::geometry::epipolar_error::EpipolarError;
+use crate::geometry::lm::{self, LmProblem, LmSettings, NonFiniteStep, StepSolve, StepTrial};
 use crate::geometry::robust_loss::RobustLoss;
 #[cfg(doc)]
 use crate::geometry::epipolar_error::{angular_error_sq, paper_geometric_error_sq};
@@ -586,6 +588,72 @@ fn retract(pose: &RelPose, basis: &Matrix3x2<f64>, delta: &SVector<f64, 5>) -> R
     }
 }
 
+/// The LM engine's settings of the relative-pose refinements (central and
+/// generalized): up to `max_iterations` tries, `lambda` from 1e-4 within
+/// `[1e-12, 1e12]`, a singular system counts against the limit and a
+/// non-finite step ends the run.
+pub(crate) fn lm_settings(max_iterations: usize) -> LmSettings {
+    LmSettings {
+        max_tries: u32::try_from(max_iterations).unwrap_or(u32::MAX),
+        initial_lambda: 1e-4,
+        min_lambda: 1e-12,
+        max_lambda: 1e12,
+        stop_on_singular: true,
+        non_finite: NonFiniteStep::Stop,
+    }
+}
+
+/// The central refinement as an [`LmProblem`]: the estimate, its tangent
+/// basis and normal equations, and the last solved step.
+struct CentralLm<'a> {
+    b_1: &'a [Vector3<f64>],
+    b_2: &'a [Vector3<f64>],
+    mask: Option<&'a [bool]>,
+    opts: &'a CentralRefineOptions,
+    pose: RelPose,
+    basis: Matrix3x2<f64>,
+    cur: Normal,
+    delta: SVector<f64, 5>,
+}
+
+impl LmProblem for CentralLm<'_> {
+    /// Marquardt damping `lambda max(H_kk, 1e-12) + 1e-18` on the diagonal.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let mut a = self.cur.h;
+        for k in 0..5 {
+            a[(k, k)] += lambda * self.cur.h[(k, k)].max(1e-12) + 1e-18;
+        }
+        let Some(chol) = a.cholesky() else {
+            return StepSolve::Singular;
+        };
+        let delta = -chol.solve(&self.cur.g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.delta = delta;
+        StepSolve::Solved
+    }
+
+    /// Accepted when the robust cost falls with at least 5 correspondences
+    /// left; converged when the relative decrease or the step is below the
+    /// options' tolerances.
+    fn try_step(&mut self) -> StepTrial {
+        let cand = retract(&self.pose, &self.basis, &self.delta);
+        let cand_basis = tangent_basis(&cand.translation);
+        let next = accumulate(&cand, &cand_basis, self.b_1, self.b_2, self.mask, self.opts);
+        if !(next.num_used >= 5 && next.cost < self.cur.cost) {
+            return StepTrial::Rejected;
+        }
+        let decrease = self.cur.cost - next.cost;
+        let converged = decrease <= self.opts.function_tolerance * self.cur.cost
+            || self.delta.norm() <= self.opts.step_tolerance;
+        self.pose = cand;
+        self.basis = cand_basis;
+        self.cur = next;
+        StepTrial::Accepted { converged }
+    }
+}
+
 /// Refines `pose0` (translation normalised first) by Levenberg-Marquardt on
 /// the masked correspondences (`mask[i]` true = use; `None` = all).
 ///
@@ -615,12 +683,12 @@ pub fn refine_central(
             "initial translation is zero or not finite",
         ));
     }
-    let mut pose = RelPose {
+    let pose = RelPose {
         rotation: pose0.rotation,
         translation: pose0.translation / tn,
     };
-    let mut basis = tangent_basis(&pose.translation);
-    let mut cur = accumulate(&pose, &basis, b_1, b_2, mask, opts);
+    let basis = tangent_basis(&pose.translation);
+    let cur = accumulate(&pose, &basis, b_1, b_2, mask, opts);
     if cur.num_used < 5 {
         return Err(EstimateError::TooFewPoints {
             got: cur.num_used,
@@ -628,46 +696,18 @@ pub fn refine_central(
         });
     }
     let initial_cost = cur.cost;
-    let mut lambda = 1e-4;
-    let mut iterations = 0;
-    while iterations < opts.max_iterations {
-        iterations += 1;
-        let mut a = cur.h;
-        for k in 0..5 {
-            a[(k, k)] += lambda * cur.h[(k, k)].max(1e-12) + 1e-18;
-        }
-        let Some(chol) = a.cholesky() else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-            continue;
-        };
-        let delta = -chol.solve(&cur.g);
-        if !delta.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        let cand = retract(&pose, &basis, &delta);
-        let cand_basis = tangent_basis(&cand.translation);
-        let next = accumulate(&cand, &cand_basis, b_1, b_2, mask, opts);
-        if next.num_used >= 5 && next.cost < cur.cost {
-            let decrease = cur.cost - next.cost;
-            let converged = decrease <= opts.function_tolerance * cur.cost
-                || delta.norm() <= opts.step_tolerance;
-            pose = cand;
-            basis = cand_basis;
-            cur = next;
-            lambda = (lambda * 0.1).max(1e-12);
-            if converged {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-        }
-    }
+    let mut lm = CentralLm {
+        b_1,
+        b_2,
+        mask,
+        opts,
+        pose,
+        basis,
+        cur,
+        delta: SVector::zeros(),
+    };
+    let report = lm::minimize(&mut lm, &lm_settings(opts.max_iterations));
+    let (pose, cur, iterations) = (lm.pose, lm.cur, report.tries as usize);
     let dof = cur.num_residuals.saturating_sub(5).max(1) as f64;
     Ok(CentralRefinement {
         pose,

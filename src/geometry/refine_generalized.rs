@@ -57,7 +57,8 @@
 //! magnitude comes only from the offset terms `k_i`: with 0.1 m offsets it
 //! is weakly observable (and unobservable without rotation).
 //!
-//! Levenberg-Marquardt with the robust losses of `refine_central`; the
+//! Levenberg-Marquardt (the shared engine `lm`, same settings as
+//! `refine_central`) with the robust losses of `robust_loss`; the
 //! information matrix is `J^T W J / sigma^2` over
 //! `(d_rot, d_dir, d_log_scale)`.
 // `!(a > b)` is deliberate throughout: it also rejects NaN.
@@ -65,7 +66,8 @@
 
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
-use crate::geometry::refine_central::tangent_basis;
+use crate::geometry::lm::{self, LmProblem, StepSolve, StepTrial};
+use crate::geometry::refine_central::{lm_settings, tangent_basis};
 use crate::geometry::ray_pairs::RayPairs;
 use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{EstimateError, RelPose};
@@ -310,6 +312,64 @@ fn accumulate(
     out
 }
 
+/// The generalized refinement as an [`LmProblem`] (same engine settings as
+/// the central one, `refine_central::lm_settings`).
+struct GeneralizedLm<'a> {
+    rays: &'a RayPairs<'a>,
+    inliers: Option<&'a [bool]>,
+    loss: &'a RobustLoss,
+    opts: &'a GeneralizedRefineOptions,
+    pose: RelPose,
+    basis: Matrix3x2<f64>,
+    cur: Normal,
+    delta: SVector<f64, 6>,
+}
+
+impl LmProblem for GeneralizedLm<'_> {
+    /// Marquardt damping `lambda max(H_kk, 1e-12) + 1e-18` on the diagonal.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let mut a = self.cur.h;
+        for k in 0..6 {
+            a[(k, k)] += lambda * self.cur.h[(k, k)].max(1e-12) + 1e-18;
+        }
+        let Some(chol) = a.cholesky() else {
+            return StepSolve::Singular;
+        };
+        let delta = -chol.solve(&self.cur.g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.delta = delta;
+        StepSolve::Solved
+    }
+
+    /// Accepted when the robust cost falls with at least 6 correspondences
+    /// left; converged on the options' tolerances.
+    fn try_step(&mut self) -> StepTrial {
+        let delta = &self.delta;
+        let s_old = self.pose.translation.norm();
+        let d_old = self.pose.translation / s_old;
+        let d_new = (d_old + self.basis * Vector2::new(delta[3], delta[4])).normalize();
+        let s_new = s_old * delta[5].clamp(-2.0, 2.0).exp();
+        let cand = RelPose {
+            rotation: Rotation3::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2]))
+                * self.pose.rotation,
+            translation: d_new * s_new,
+        };
+        let cand_basis = tangent_basis(&d_new);
+        let next = accumulate(&cand, &cand_basis, self.rays, self.inliers, self.loss);
+        if !(next.num_used >= 6 && next.cost < self.cur.cost) {
+            return StepTrial::Rejected;
+        }
+        let converged = self.cur.cost - next.cost <= self.opts.function_tolerance * self.cur.cost
+            || delta.norm() <= self.opts.step_tolerance;
+        self.pose = cand;
+        self.basis = cand_basis;
+        self.cur = next;
+        StepTrial::Accepted { converged }
+    }
+}
+
 /// Refines `pose0` with the true camera offsets of `rays` (correspondence
 /// `i` seen by camera `cam_idx[i]` in both frame sets). `inliers` selects the correspondences (`None` = all); ones with an
 /// out-of-range camera index or a non-finite residual are skipped.
@@ -348,13 +408,13 @@ pub fn refine_generalized(
             scale = s;
         }
     }
-    let mut pose = RelPose {
+    let pose = RelPose {
         rotation: pose0.rotation,
         translation: dir * scale,
     };
     let loss = &opts.loss;
-    let mut basis = tangent_basis(&dir);
-    let mut cur = accumulate(&pose, &basis, rays, inliers, loss);
+    let basis = tangent_basis(&dir);
+    let cur = accumulate(&pose, &basis, rays, inliers, loss);
     if cur.num_used < 6 {
         return Err(EstimateError::TooFewPoints {
             got: cur.num_used,
@@ -362,53 +422,18 @@ pub fn refine_generalized(
         });
     }
     let initial_cost = cur.cost;
-    let mut lambda = 1e-4;
-    let mut iterations = 0;
-    while iterations < opts.max_iterations {
-        iterations += 1;
-        let mut a = cur.h;
-        for k in 0..6 {
-            a[(k, k)] += lambda * cur.h[(k, k)].max(1e-12) + 1e-18;
-        }
-        let Some(chol) = a.cholesky() else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-            continue;
-        };
-        let delta = -chol.solve(&cur.g);
-        if !delta.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        let s_old = pose.translation.norm();
-        let d_old = pose.translation / s_old;
-        let d_new = (d_old + basis * Vector2::new(delta[3], delta[4])).normalize();
-        let s_new = s_old * delta[5].clamp(-2.0, 2.0).exp();
-        let cand = RelPose {
-            rotation: Rotation3::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2]))
-                * pose.rotation,
-            translation: d_new * s_new,
-        };
-        let cand_basis = tangent_basis(&d_new);
-        let next = accumulate(&cand, &cand_basis, rays, inliers, loss);
-        if next.num_used >= 6 && next.cost < cur.cost {
-            let converged = cur.cost - next.cost <= opts.function_tolerance * cur.cost
-                || delta.norm() <= opts.step_tolerance;
-            pose = cand;
-            basis = cand_basis;
-            cur = next;
-            lambda = (lambda * 0.1).max(1e-12);
-            if converged {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-        }
-    }
+    let mut lm = GeneralizedLm {
+        rays,
+        inliers,
+        loss,
+        opts,
+        pose,
+        basis,
+        cur,
+        delta: SVector::zeros(),
+    };
+    let report = lm::minimize(&mut lm, &lm_settings(opts.max_iterations));
+    let (pose, cur, iterations) = (lm.pose, lm.cur, report.tries as usize);
     let residual_variance = cur.sum_sq / (cur.num_used.saturating_sub(6).max(1) as f64);
     let information = if residual_variance > 0.0 && residual_variance.is_finite() {
         cur.h / residual_variance

@@ -430,7 +430,6 @@ pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
-    use rand_distr::StandardNormal;
 
     pub(crate) use crate::geometry::test_support::unit;
 

@@ -469,10 +469,12 @@ mod tests {
             assert!(
                 matches!(central.estimate(&b, &b), Err(EstimateError::InvalidOption { field: f, .. }) if f == field)
             );
-            assert_eq!(central.options(), &opts, "kept as given");
+            // Kept as given (Debug: NaN is not equal to itself).
+            assert_eq!(format!("{:?}", central.options()), format!("{opts:?}"));
             let mut generalized = GeneralizedRelposeEstimator::new(opts);
             let cam = vec![0u8; b.len()];
-            let rays = RayPairs::new(&b, &b, &cam, &[Vector3::zeros()]).unwrap();
+            let centres = [Vector3::zeros()];
+            let rays = RayPairs::new(&b, &b, &cam, &centres).unwrap();
             assert!(matches!(
                 generalized.estimate(&rays),
                 Err(EstimateError::InvalidOption { field: f, .. }) if f == field

@@ -95,7 +95,7 @@ impl Sturm10 {
     /// `None` when a remainder loses more than one degree (then use
     /// [`SturmGeneric`]).
     #[inline(always)]
-    fn new<const FMA: bool>(p: &[f64; 11]) -> Option<Self> {
+    pub(super) fn new<const FMA: bool>(p: &[f64; 11]) -> Option<Self> {
         let inv = 1.0 / p[10].abs();
         let p0: [f64; 11] = std::array::from_fn(|i| p[i] * inv);
         let p1: [f64; 11] = std::array::from_fn(|i| {
@@ -404,7 +404,7 @@ pub(super) struct SplitPoly {
 }
 
 impl SplitPoly {
-    fn new(q: &[f64; 11]) -> Self {
+    pub(super) fn new(q: &[f64; 11]) -> Self {
         let mut d = [0.0; 10];
         for i in 0..10 {
             d[i] = (i + 1) as f64 * q[i + 1];
@@ -416,7 +416,7 @@ impl SplitPoly {
     }
 
     #[inline(always)]
-    fn eval<const FMA: bool>(&self, x: f64) -> f64 {
+    pub(super) fn eval<const FMA: bool>(&self, x: f64) -> f64 {
         let y = x * x;
         let mut v = [0.0; 2];
         for c in self.q.iter().rev() {
@@ -427,7 +427,7 @@ impl SplitPoly {
 
     /// `(q(x), q'(x))`.
     #[inline(always)]
-    fn eval_with_derivative<const FMA: bool>(&self, x: f64) -> (f64, f64) {
+    pub(super) fn eval_with_derivative<const FMA: bool>(&self, x: f64) -> (f64, f64) {
         let y = x * x;
         let mut v = [0.0; 2];
         let mut w = [0.0; 2];

@@ -90,7 +90,6 @@ mod tests {
     use nalgebra::Rotation3;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
-    use rand_distr::StandardNormal;
 
     use crate::geometry::test_support::unit;
 

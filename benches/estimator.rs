@@ -154,8 +154,12 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
+/// The hallway bench's threshold, 2.5 px at 380 px (2.5 sigma at 1 px;
+/// `RansacOptions::threshold_rad`), not the daemon's 1.5 px default.
 fn options(error: EpipolarError) -> RansacOptions {
-    RansacOptions::default().with_error(error)
+    RansacOptions::default()
+        .with_threshold_px(2.5, 380.0)
+        .with_error(error)
 }
 
 /// Medians over fresh scenes: (ms, rotation deg, direction deg, failures).

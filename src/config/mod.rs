@@ -638,10 +638,7 @@ mod tests {
         let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\nwindow = 6\nloss = \"cauchy\"\n");
         let cfg = Config::from_toml_str(&text, p()).unwrap();
         assert_eq!(cfg.estimator.ba.window, 6);
-        assert_eq!(
-            cfg.estimator.ba.loss,
-            crate::geometry::ba::LossKind::Cauchy
-        );
+        assert_eq!(cfg.estimator.ba.loss, crate::geometry::ba::LossKind::Cauchy);
         assert!(cfg.estimator.ba.enabled);
         let text = format!("{BUILTIN_UAV_RIG}\n[estimator.ba]\nwindoww = 6\n");
         let e = Config::from_toml_str(&text, p()).unwrap_err();

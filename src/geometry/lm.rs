@@ -242,10 +242,25 @@ mod tests {
         assert!(report.accepted >= 1 && report.tries <= 50);
         assert_ne!(report.stop, LmStop::NonFiniteStep);
         // At the minimum every step is rejected until the damping limit.
-        let report = minimize(&mut p, &LmSettings { max_tries: 1000, ..settings() });
-        assert!(matches!(report.stop, LmStop::DampingLimit | LmStop::Converged));
+        let report = minimize(
+            &mut p,
+            &LmSettings {
+                max_tries: 1000,
+                ..settings()
+            },
+        );
+        assert!(matches!(
+            report.stop,
+            LmStop::DampingLimit | LmStop::Converged
+        ));
         // A zero try budget does nothing.
-        let report = minimize(&mut p, &LmSettings { max_tries: 0, ..settings() });
+        let report = minimize(
+            &mut p,
+            &LmSettings {
+                max_tries: 0,
+                ..settings()
+            },
+        );
         assert_eq!((report.tries, report.accepted), (0, 0));
     }
 
@@ -262,11 +277,20 @@ mod tests {
                 unreachable!("never solved")
             }
         }
-        let s = LmSettings { max_tries: 100, ..settings() };
+        let s = LmSettings {
+            max_tries: 100,
+            ..settings()
+        };
         let r = minimize(&mut Never, &s);
         assert_eq!(r.stop, LmStop::DampingLimit);
         assert_eq!(r.tries, 17, "1e-4 * 10^17 > 1e12");
-        let r = minimize(&mut Never, &LmSettings { stop_on_singular: false, ..s });
+        let r = minimize(
+            &mut Never,
+            &LmSettings {
+                stop_on_singular: false,
+                ..s
+            },
+        );
         assert_eq!((r.stop, r.tries), (LmStop::MaxTries, 100));
     }
 }

@@ -441,14 +441,63 @@ mod tests {
         let d = RansacOptions::default();
         assert_eq!(d.validate(), Ok(()));
         let cases: [(&str, RansacOptions); 9] = [
-            ("threshold_rad", RansacOptions { threshold_rad: 0.0, ..d }),
-            ("threshold_rad", RansacOptions { threshold_rad: f64::NAN, ..d }),
-            ("confidence", RansacOptions { confidence: 1.0, ..d }),
-            ("max_iterations", RansacOptions { max_iterations: 0, min_iterations: 0, ..d }),
-            ("min_iterations", RansacOptions { min_iterations: 2000, ..d }),
-            ("lo_max_points", RansacOptions { lo_max_points: 3, ..d }),
-            ("min_inlier_ratio", RansacOptions { min_inlier_ratio: 1.5, ..d }),
-            ("pure_rotation_ratio", RansacOptions { pure_rotation_ratio: 0.0, ..d }),
+            (
+                "threshold_rad",
+                RansacOptions {
+                    threshold_rad: 0.0,
+                    ..d
+                },
+            ),
+            (
+                "threshold_rad",
+                RansacOptions {
+                    threshold_rad: f64::NAN,
+                    ..d
+                },
+            ),
+            (
+                "confidence",
+                RansacOptions {
+                    confidence: 1.0,
+                    ..d
+                },
+            ),
+            (
+                "max_iterations",
+                RansacOptions {
+                    max_iterations: 0,
+                    min_iterations: 0,
+                    ..d
+                },
+            ),
+            (
+                "min_iterations",
+                RansacOptions {
+                    min_iterations: 2000,
+                    ..d
+                },
+            ),
+            (
+                "lo_max_points",
+                RansacOptions {
+                    lo_max_points: 3,
+                    ..d
+                },
+            ),
+            (
+                "min_inlier_ratio",
+                RansacOptions {
+                    min_inlier_ratio: 1.5,
+                    ..d
+                },
+            ),
+            (
+                "pure_rotation_ratio",
+                RansacOptions {
+                    pure_rotation_ratio: 0.0,
+                    ..d
+                },
+            ),
             (
                 "loss",
                 RansacOptions {

@@ -45,8 +45,8 @@ use crate::geometry::refine_central::{
     fit_rotation_only, information_at_reversed_translation, refine_central, CentralRefineOptions,
     CentralRefinement,
 };
-use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::relpose_5pt::{self, relpose_5pt};
+use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::triangulate::triangulate_depths;
 use crate::geometry::{bearing_is_valid, EstimateError, RelPose};
 
@@ -798,7 +798,6 @@ mod tests {
         let s = scene(&mut rng, truth, &SceneParams::default());
         assert!(!est.estimate(&s.b_1, &s.b_2).unwrap().pure_rotation);
     }
-
 
     #[test]
     fn translation_sign_is_decided_by_all_inliers() {

@@ -18,12 +18,12 @@ use nalgebra::Vector3;
 use crate::geometry::epipolar_error::generalized_error_sq;
 use crate::geometry::gen_relpose_17pt::{self, gen_relpose_17pt};
 use crate::geometry::ransac::{MinimalSolver, RansacEngine, RansacOptions, Verifier};
+use crate::geometry::ray_pairs::{RayPairs, RayPairsBuf};
 use crate::geometry::refine_central::{refine_central, CentralRefineOptions};
-use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::refine_generalized::{
     refine_generalized, GeneralizedEstimate, GeneralizedRefineOptions,
 };
-use crate::geometry::ray_pairs::{RayPairs, RayPairsBuf};
+use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{bearing_is_valid, EstimateError, RelPose};
 
 /// The centre of the compacted correspondence `i` (valid by construction:
@@ -106,7 +106,8 @@ impl Verifier for GeneralizedVerifier {
         let mut total = 0.0;
         for i in 0..rays.len() {
             let c = centre(data, i);
-            total += generalized_error_sq(model, &rays.b_1()[i], &c, &rays.b_2()[i], &c).min(thr_sq);
+            total +=
+                generalized_error_sq(model, &rays.b_1()[i], &c, &rays.b_2()[i], &c).min(thr_sq);
             if i % 32 == 31 && total > bail {
                 return total;
             }
@@ -254,7 +255,13 @@ impl GeneralizedRelposeEstimator {
         self.options_ok.clone()?;
         self.data.reset(rays.centres());
         self.index.clear();
-        for (i, ((p, q), &k)) in rays.b_1().iter().zip(rays.b_2()).zip(rays.cam_idx()).enumerate() {
+        for (i, ((p, q), &k)) in rays
+            .b_1()
+            .iter()
+            .zip(rays.b_2())
+            .zip(rays.cam_idx())
+            .enumerate()
+        {
             if bearing_is_valid(p) && bearing_is_valid(q) && rays.centre(i).is_some() {
                 self.data.push(p.normalize(), q.normalize(), k);
                 self.index.push(i);
@@ -314,7 +321,6 @@ impl GeneralizedRelposeEstimator {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -339,7 +345,9 @@ mod tests {
             ..Default::default()
         };
         let s = scene(&mut rng, truth, &p);
-        let r = est.estimate(&RayPairs::new(&s.b_1, &s.b_2, &s.cam, &cs).unwrap()).unwrap();
+        let r = est
+            .estimate(&RayPairs::new(&s.b_1, &s.b_2, &s.cam, &cs).unwrap())
+            .unwrap();
         assert!(
             rot_err_deg(&r.refined.pose.rotation, &truth.rotation) < 1e-6,
             "{r:?}"
@@ -351,7 +359,9 @@ mod tests {
             ..Default::default()
         };
         let s = scene(&mut rng, truth, &p);
-        let r = est.estimate(&RayPairs::new(&s.b_1, &s.b_2, &s.cam, &cs).unwrap()).unwrap();
+        let r = est
+            .estimate(&RayPairs::new(&s.b_1, &s.b_2, &s.cam, &cs).unwrap())
+            .unwrap();
         assert!(r.refined.pose.rotation_error_deg(&truth) < 0.2, "{r:?}");
         assert!(r.refined.pose_unit.translation_dir_error_deg(&s.truth) < 5.0);
         let false_in = est

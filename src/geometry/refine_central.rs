@@ -47,10 +47,10 @@
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
 use crate::geometry::epipolar_error::EpipolarError;
-use crate::geometry::lm::{self, LmProblem, LmSettings, NonFiniteStep, StepSolve, StepTrial};
-use crate::geometry::robust_loss::RobustLoss;
 #[cfg(doc)]
 use crate::geometry::epipolar_error::{angular_error_sq, paper_geometric_error_sq};
+use crate::geometry::lm::{self, LmProblem, LmSettings, NonFiniteStep, StepSolve, StepTrial};
+use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{EstimateError, RelPose};
 
 /// Options of [`refine_central`].
@@ -985,12 +985,8 @@ mod tests {
         let init = perturbed(&truth, &mut rng, 0.01);
         let ls = refine_central(&init, &b_1, &b_2, None, &Default::default()).unwrap();
         for loss in [
-            RobustLoss::Huber {
-                scale: 2.0 * sigma,
-            },
-            RobustLoss::Cauchy {
-                scale: 2.0 * sigma,
-            },
+            RobustLoss::Huber { scale: 2.0 * sigma },
+            RobustLoss::Cauchy { scale: 2.0 * sigma },
         ] {
             let opts = CentralRefineOptions {
                 loss,

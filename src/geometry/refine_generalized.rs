@@ -67,8 +67,8 @@
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
 use crate::geometry::lm::{self, LmProblem, StepSolve, StepTrial};
-use crate::geometry::refine_central::{lm_settings, tangent_basis};
 use crate::geometry::ray_pairs::RayPairs;
+use crate::geometry::refine_central::{lm_settings, tangent_basis};
 use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{EstimateError, RelPose};
 
@@ -639,13 +639,7 @@ pub(crate) mod tests {
                 rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.005) * truth.rotation,
                 translation: (truth.translation.normalize() + unit(&mut rng) * 0.02).normalize(),
             };
-            let out = refine_generalized(
-                &start,
-                &s.rays(),
-                None,
-                &Default::default(),
-            )
-            .unwrap();
+            let out = refine_generalized(&start, &s.rays(), None, &Default::default()).unwrap();
             assert!(
                 rot_err_deg(&out.pose.rotation, &truth.rotation) < 1e-6,
                 "{out:?}"
@@ -669,13 +663,7 @@ pub(crate) mod tests {
                 rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.005) * truth.rotation,
                 translation: truth.translation.normalize(),
             };
-            let out = refine_generalized(
-                &start,
-                &s.rays(),
-                None,
-                &Default::default(),
-            )
-            .unwrap();
+            let out = refine_generalized(&start, &s.rays(), None, &Default::default()).unwrap();
             rot.push(out.pose.rotation_error_deg(&truth));
             tdir.push(out.pose_unit.translation_dir_error_deg(&truth));
             assert!(out.information.cholesky().is_some());
@@ -721,8 +709,6 @@ pub(crate) mod tests {
             translation: Vector3::new(f64::NAN, 0.0, 0.0),
             ..truth
         };
-        assert!(
-            refine_generalized(&nan_pose, &s.rays(), None, &o).is_err()
-        );
+        assert!(refine_generalized(&nan_pose, &s.rays(), None, &o).is_err());
     }
 }

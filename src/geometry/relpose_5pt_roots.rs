@@ -301,7 +301,10 @@ pub(super) fn real_roots_generic(p: &[f64; 11], n: usize, roots: &mut [f64; 10])
 /// Bisection on Sturm counts until each interval holds one root, then
 /// [`polish_root`].
 #[inline(always)]
-pub(super) fn isolate_roots<const FMA: bool, S: SturmSequence>(sturm: &S, roots: &mut [f64; 10]) -> usize {
+pub(super) fn isolate_roots<const FMA: bool, S: SturmSequence>(
+    sturm: &S,
+    roots: &mut [f64; 10],
+) -> usize {
     let q = sturm.p0();
     let n = sturm.degree();
     let split = SplitPoly::new(q);

@@ -16,8 +16,7 @@ type Solver =
 /// Both code paths: the dispatched one (fused multiply-adds on CPUs with
 /// AVX2 and FMA) and the portable one, which must stay tested on such
 /// CPUs too.
-const SOLVERS: [(&str, Solver); 2] =
-    [("dispatched", essential_5pt), ("portable", solve::<false>)];
+const SOLVERS: [(&str, Solver); 2] = [("dispatched", essential_5pt), ("portable", solve::<false>)];
 
 /// [`relpose_5pt`] with the given essential-matrix solver.
 fn relpose_with(
@@ -42,10 +41,7 @@ fn random_pose(rng: &mut ChaCha8Rng) -> RelPose {
 }
 
 /// Five points at 2..20 m all around the sphere and their bearings.
-fn random_problem(
-    rng: &mut ChaCha8Rng,
-    pose: &RelPose,
-) -> ([Vector3<f64>; 5], [Vector3<f64>; 5]) {
+fn random_problem(rng: &mut ChaCha8Rng, pose: &RelPose) -> ([Vector3<f64>; 5], [Vector3<f64>; 5]) {
     let mut b_1 = [Vector3::zeros(); 5];
     let mut b_2 = [Vector3::zeros(); 5];
     for k in 0..5 {
@@ -425,8 +421,7 @@ fn backward_looking_cameras() {
             let mut b_2 = [Vector3::zeros(); 5];
             let mut k = 0;
             while k < 5 {
-                let dir =
-                    Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), -1.0);
+                let dir = Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), -1.0);
                 let x_1 = dir.normalize() * rng.gen_range(4.0..20.0);
                 let x_2 = pose.transform(&x_1);
                 if x_2.z / x_2.norm() > -0.3 {

@@ -102,7 +102,10 @@ mod tests {
                 let num = (loss.evaluate(s + h).0 - loss.evaluate(s - h).0) / (2.0 * h);
                 let (rho, w) = loss.evaluate(s);
                 assert!((num - w).abs() < 1e-6, "{loss:?} s={s}: {num} vs {w}");
-                assert!(rho <= s + 1e-15, "{loss:?}: robust cost above least squares");
+                assert!(
+                    rho <= s + 1e-15,
+                    "{loss:?}: robust cost above least squares"
+                );
             }
         }
         let huber = LossKind::Huber.with_scale(k);

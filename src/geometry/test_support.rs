@@ -18,7 +18,6 @@ pub(crate) fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
     .normalize()
 }
 
-
 /// Camera `k`'s rotation `R_rig_cam`: front (z), right side (x), rear (-z).
 pub(crate) fn r_rig_cam(k: usize) -> Rotation3<f64> {
     match k {
@@ -110,8 +109,8 @@ pub(crate) fn scene(rng: &mut ChaCha8Rng, truth: RelPose, p: &SceneParams) -> Sc
         let mut tries = 0;
         while made < p.per_camera && tries < 100 * p.per_camera {
             tries += 1;
-            let d_cam = Vector3::new(rng.gen_range(-tan..tan), rng.gen_range(-tan..tan), 1.0)
-                .normalize();
+            let d_cam =
+                Vector3::new(rng.gen_range(-tan..tan), rng.gen_range(-tan..tan), 1.0).normalize();
             let depth = rng.gen_range(2.0..20.0);
             let x_1 = c + r_rc * (d_cam * depth);
             let x_2 = truth.transform(&x_1);
@@ -125,8 +124,7 @@ pub(crate) fn scene(rng: &mut ChaCha8Rng, truth: RelPose, p: &SceneParams) -> Sc
             let b1_cam = image_noise(rng, &d_cam, sigma);
             let is_out = rng.gen_bool(p.outlier_ratio.clamp(0.0, 1.0));
             let b2_cam = if is_out {
-                Vector3::new(rng.gen_range(-tan..tan), rng.gen_range(-tan..tan), 1.0)
-                    .normalize()
+                Vector3::new(rng.gen_range(-tan..tan), rng.gen_range(-tan..tan), 1.0).normalize()
             } else {
                 image_noise(rng, &d2_cam.normalize(), sigma)
             };
@@ -142,9 +140,7 @@ pub(crate) fn scene(rng: &mut ChaCha8Rng, truth: RelPose, p: &SceneParams) -> Sc
 
 pub(crate) fn random_motion(rng: &mut ChaCha8Rng) -> RelPose {
     RelPose {
-        rotation: Rotation3::from_scaled_axis(
-            unit(rng) * rng.gen_range(2f64..10.0).to_radians(),
-        ),
+        rotation: Rotation3::from_scaled_axis(unit(rng) * rng.gen_range(2f64..10.0).to_radians()),
         translation: unit(rng) * rng.gen_range(0.2..0.5),
     }
 }

@@ -15,7 +15,8 @@
 //! C     = sum_o rho(|e_o|^2)
 //! ```
 //! through the camera's intrinsics and distortion (`pi_k` =
-//! [`CameraModel::project_with_jacobian`], analytic). `rho` is Huber
+//! [`CameraModel::project_with_jacobian`], analytic). `rho` (the shared
+//! `robust_loss`, scale `delta = loss_scale_px`) is Huber
 //! (`e^2` below `delta`, `2 delta |e| - delta^2` above) or Cauchy
 //! (`delta^2 ln(1 + e^2 / delta^2)`), minimised by iteratively reweighted
 //! least squares (weight `rho' = 1` / `delta / |e|`, resp.
@@ -41,7 +42,8 @@
 //! solved with nalgebra's Cholesky. Damping is Marquardt's
 //! (`diag *= 1 + lambda`, plus a tiny absolute floor so a point at
 //! infinity, whose depth the residuals do not see, keeps an invertible
-//! block). A step is kept only if it lowers the robust cost, else `lambda`
+//! block). The iterations are the shared Levenberg-Marquardt engine's
+//! (`lm`): a step is kept only if it lowers the robust cost, else `lambda`
 //! grows tenfold; non-finite steps are rejected the same way.
 //!
 //! # Gauge
@@ -86,7 +88,12 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::camera::CameraModel;
+use crate::geometry::lm::{
+    self, LmProblem, LmSettings, LmStop, NonFiniteStep, StepSolve, StepTrial,
+};
+pub use crate::geometry::robust_loss::LossKind;
 use crate::geometry::rig::Rig;
+use crate::geometry::robust_loss::RobustLoss;
 
 /// One camera of the rig as the cost needs it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -138,44 +145,13 @@ impl BaCamera {
     }
 }
 
-/// Robust loss on the reprojection error (module doc).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RobustLoss {
-    #[default]
-    Huber,
-    Cauchy,
-}
-
-impl RobustLoss {
-    /// `(rho(e^2), weight)` of an error of squared norm `e2`, scale `delta`.
-    #[inline]
-    fn eval(self, e2: f64, delta: f64) -> (f64, f64) {
-        let d2 = delta * delta;
-        match self {
-            RobustLoss::Huber => {
-                if e2 <= d2 {
-                    (e2, 1.0)
-                } else {
-                    let e = e2.sqrt();
-                    (2.0 * delta * e - d2, delta / e)
-                }
-            }
-            RobustLoss::Cauchy => {
-                let q = e2 / d2;
-                (d2 * q.ln_1p(), 1.0 / (1.0 + q))
-            }
-        }
-    }
-}
-
 /// Solver settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaOptions {
     /// LM iterations (accepted or not) of the main solve.
     pub iterations: u32,
     /// Robust loss and its scale, pixels.
-    pub loss: RobustLoss,
+    pub loss: LossKind,
     pub loss_scale_px: f64,
     /// Observations above this reprojection error are dropped after the
     /// solve, pixels.
@@ -195,7 +171,7 @@ impl Default for BaOptions {
     fn default() -> Self {
         Self {
             iterations: 10,
-            loss: RobustLoss::Huber,
+            loss: LossKind::Huber,
             loss_scale_px: 1.0,
             outlier_px: 3.0,
             fixed_poses: 2,
@@ -485,7 +461,7 @@ impl BundleAdjuster {
     /// Robust cost at the trial values (`None`: some point left the images'
     /// valid range, a worse step).
     fn cost_try(&self, cams: &[BaCamera], problem: &BaProblem) -> f64 {
-        let delta = self.opts.loss_scale_px;
+        let loss: RobustLoss = self.opts.loss.with_scale(self.opts.loss_scale_px);
         let mut c = 0.0;
         for o in problem.observations.iter().filter(|o| o.inlier) {
             if self.n_obs[o.point as usize] < 2 {
@@ -496,8 +472,8 @@ impl BundleAdjuster {
             let cam = &cams[o.camera as usize];
             let p_cam = cam.r_cam_rig * x_rig + cam.t_cam_rig * self.scale_try;
             match cam.model.project(&p_cam) {
-                Some(px) => c += self.opts.loss.eval((px - o.pixel).norm_squared(), delta).0,
-                None => c += self.opts.loss.eval(1e6, delta).0,
+                Some(px) => c += loss.evaluate((px - o.pixel).norm_squared()).0,
+                None => c += loss.evaluate(1e6).0,
             }
         }
         c
@@ -507,7 +483,7 @@ impl BundleAdjuster {
     fn linearise(&mut self, cams: &[BaCamera], problem: &BaProblem) -> f64 {
         let n_poses = self.r.len();
         let n_pts = self.x.len();
-        let delta = self.opts.loss_scale_px;
+        let loss: RobustLoss = self.opts.loss.with_scale(self.opts.loss_scale_px);
         self.u.clear();
         self.u.resize(n_poses, Matrix6::zeros());
         self.g_p.clear();
@@ -537,11 +513,11 @@ impl BundleAdjuster {
             let x_rig = self.r[p] * self.x[l] + self.t[p];
             let Some((px, a, js)) = cams[o.camera as usize].project_scaled(&x_rig, self.scale)
             else {
-                cost += self.opts.loss.eval(1e6, delta).0;
+                cost += loss.evaluate(1e6).0;
                 continue;
             };
             let e = px - o.pixel;
-            let (rho, wt) = self.opts.loss.eval(e.norm_squared(), delta);
+            let (rho, wt) = loss.evaluate(e.norm_squared());
             cost += rho;
             let mut jp = nalgebra::Matrix2x6::zeros();
             let skew = -x_rig.cross_matrix();
@@ -564,109 +540,33 @@ impl BundleAdjuster {
         cost
     }
 
-    /// LM iterations; returns the accepted steps.
+    /// LM iterations (the `lm` engine, [`WindowLm`]); returns the accepted
+    /// steps.
     fn lm(&mut self, cams: &[BaCamera], problem: &BaProblem, fixed: usize, iterations: u32) -> u32 {
-        let n_poses = self.r.len();
-        let n_free = n_poses - fixed;
-        // With the offset scale, its unknown is the last one, index `ks`.
-        let ks = 6 * n_free;
-        let est_s = self.opts.estimate_offset_scale;
-        let mut lambda = 1e-4;
-        let mut accepted = 0u32;
-        let mut cost = self.linearise(cams, problem);
+        let cost = self.linearise(cams, problem);
         // Distance gauge: pose `fixed` keeps |c_fixed - c_0| (c = -R^T t;
         // the left rotation perturbation keeps c, so only dv moves it:
         // dc = -R^T dv). A stiff penalty on the radial part of dv keeps the
         // system regular, a projection after each step keeps it exact.
-        let centre = |r: &Rotation3<f64>, t: &Vector3<f64>| -(r.inverse() * t);
         let gauge = self.gauge(fixed);
-        let mut tries = 0u32;
-        while tries < iterations {
-            tries += 1;
-            // Reduced camera system.
-            self.reduce(problem, fixed, lambda, gauge);
-            let s = std::mem::replace(&mut self.s, DMatrix::zeros(0, 0));
-            let chol = s.clone().cholesky();
-            self.s = s;
-            let Some(chol) = chol else {
-                lambda *= 10.0;
-                continue;
-            };
-            let dp = chol.solve(&self.rhs);
-            if !dp.iter().all(|v| v.is_finite()) {
-                lambda *= 10.0;
-                continue;
-            }
-            // Trial values.
-            self.r_try.clone_from(&self.r);
-            self.t_try.clone_from(&self.t);
-            self.x_try.clone_from(&self.x);
-            let ds = if est_s { dp[ks] } else { 0.0 };
-            self.scale_try = self.scale + ds;
-            for p in fixed..n_poses {
-                let d = dp.fixed_rows::<6>(6 * (p - fixed));
-                let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
-                self.r_try[p] = rot * self.r[p];
-                self.t_try[p] = rot * self.t[p] + Vector3::new(d[3], d[4], d[5]);
-            }
-            if let Some((c0, dist)) = gauge {
-                let p = fixed;
-                let c = centre(&self.r_try[p], &self.t_try[p]) - c0;
-                let n = c.norm();
-                if dist > 1e-9 && n > 1e-9 {
-                    let c = c0 + c * (dist / n);
-                    self.t_try[p] = -(self.r_try[p] * c);
-                }
-            }
-            // A factor on lengths stays positive.
-            let mut step_ok = self.scale_try > 0.0;
-            for l in 0..self.x.len() {
-                if self.n_obs[l] < 2 {
-                    continue;
-                }
-                let mut rhs = -self.g_l[l] - self.w_sl[l] * ds;
-                let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
-                for ii in a..b {
-                    let i = self.order[ii] as usize;
-                    let pi = problem.observations[i].pose as usize;
-                    if !self.used[i] || pi < fixed {
-                        continue;
-                    }
-                    let d = dp.fixed_rows::<6>(6 * (pi - fixed));
-                    rhs -= self.w[i].transpose() * d;
-                }
-                let dl = self.v_inv[l] * rhs;
-                if !dl.iter().all(|v| v.is_finite()) {
-                    step_ok = false;
-                    break;
-                }
-                self.x_try[l] = self.x[l] + dl;
-            }
-            let new_cost = if step_ok {
-                self.cost_try(cams, problem)
-            } else {
-                f64::INFINITY
-            };
-            if new_cost < cost {
-                std::mem::swap(&mut self.r, &mut self.r_try);
-                std::mem::swap(&mut self.t, &mut self.t_try);
-                std::mem::swap(&mut self.x, &mut self.x_try);
-                self.scale = self.scale_try;
-                accepted += 1;
-                let rel = (cost - new_cost) / cost.max(1e-300);
-                lambda = (lambda * 0.1).max(1e-9);
-                cost = self.linearise(cams, problem);
-                if rel < 1e-8 || dp.norm() < 1e-12 {
-                    break;
-                }
-            } else {
-                lambda *= 10.0;
-                if lambda > 1e8 {
-                    break;
-                }
-            }
-        }
-        accepted
+        let mut window = WindowLm {
+            ba: self,
+            cams,
+            problem,
+            fixed,
+            gauge,
+            cost,
+            dp: DVector::zeros(0),
+        };
+        let settings = LmSettings {
+            max_tries: iterations,
+            initial_lambda: 1e-4,
+            min_lambda: 1e-9,
+            max_lambda: 1e8,
+            stop_on_singular: false,
+            non_finite: NonFiniteStep::Reject,
+        };
+        lm::minimize(&mut window, &settings).accepted
     }
 
     /// The reduced camera system `S dp = rhs` (module doc) at the current
@@ -845,6 +745,121 @@ pub fn reprojection_error2(
     Some((px - o.pixel).norm_squared())
 }
 
+/// Camera centre `c = -R^T t` of a pose `(R, t)` (`T_rig_ref`).
+fn pose_centre(r: &Rotation3<f64>, t: &Vector3<f64>) -> Vector3<f64> {
+    -(r.inverse() * t)
+}
+
+/// The window solve as an [`LmProblem`]: the adjuster holds the estimate,
+/// its linearisation and the trial buffers; `dp` is the last solved
+/// reduced-camera step.
+struct WindowLm<'a> {
+    ba: &'a mut BundleAdjuster,
+    cams: &'a [BaCamera],
+    problem: &'a BaProblem,
+    fixed: usize,
+    gauge: Option<(Vector3<f64>, f64)>,
+    /// Robust cost at the current estimate.
+    cost: f64,
+    dp: DVector<f64>,
+}
+
+impl LmProblem for WindowLm<'_> {
+    /// The damped reduced camera system (`BundleAdjuster::reduce`, module
+    /// doc), by Cholesky.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let ba = &mut *self.ba;
+        ba.reduce(self.problem, self.fixed, lambda, self.gauge);
+        let s = std::mem::replace(&mut ba.s, DMatrix::zeros(0, 0));
+        let chol = s.clone().cholesky();
+        ba.s = s;
+        let Some(chol) = chol else {
+            return StepSolve::Singular;
+        };
+        let dp = chol.solve(&ba.rhs);
+        if !dp.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.dp = dp;
+        StepSolve::Solved
+    }
+
+    /// Back-substitutes the points, applies the step (with the distance
+    /// gauge's projection), accepted when the robust cost falls; converged
+    /// when the relative decrease is below 1e-8 or the step below 1e-12.
+    fn try_step(&mut self) -> StepTrial {
+        let ba = &mut *self.ba;
+        let (problem, fixed, dp) = (self.problem, self.fixed, &self.dp);
+        let n_poses = ba.r.len();
+        let n_free = n_poses - fixed;
+        // With the offset scale, its unknown is the last one, index `ks`.
+        let ks = 6 * n_free;
+        let est_s = ba.opts.estimate_offset_scale;
+        // Trial values.
+        ba.r_try.clone_from(&ba.r);
+        ba.t_try.clone_from(&ba.t);
+        ba.x_try.clone_from(&ba.x);
+        let ds = if est_s { dp[ks] } else { 0.0 };
+        ba.scale_try = ba.scale + ds;
+        for p in fixed..n_poses {
+            let d = dp.fixed_rows::<6>(6 * (p - fixed));
+            let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
+            ba.r_try[p] = rot * ba.r[p];
+            ba.t_try[p] = rot * ba.t[p] + Vector3::new(d[3], d[4], d[5]);
+        }
+        if let Some((c0, dist)) = self.gauge {
+            let p = fixed;
+            let c = pose_centre(&ba.r_try[p], &ba.t_try[p]) - c0;
+            let n = c.norm();
+            if dist > 1e-9 && n > 1e-9 {
+                let c = c0 + c * (dist / n);
+                ba.t_try[p] = -(ba.r_try[p] * c);
+            }
+        }
+        // A factor on lengths stays positive.
+        let mut step_ok = ba.scale_try > 0.0;
+        for l in 0..ba.x.len() {
+            if ba.n_obs[l] < 2 {
+                continue;
+            }
+            let mut rhs = -ba.g_l[l] - ba.w_sl[l] * ds;
+            let (a, b) = (ba.start[l] as usize, ba.start[l + 1] as usize);
+            for ii in a..b {
+                let i = ba.order[ii] as usize;
+                let pi = problem.observations[i].pose as usize;
+                if !ba.used[i] || pi < fixed {
+                    continue;
+                }
+                let d = dp.fixed_rows::<6>(6 * (pi - fixed));
+                rhs -= ba.w[i].transpose() * d;
+            }
+            let dl = ba.v_inv[l] * rhs;
+            if !dl.iter().all(|v| v.is_finite()) {
+                step_ok = false;
+                break;
+            }
+            ba.x_try[l] = ba.x[l] + dl;
+        }
+        let new_cost = if step_ok {
+            ba.cost_try(self.cams, problem)
+        } else {
+            f64::INFINITY
+        };
+        if !(new_cost < self.cost) {
+            return StepTrial::Rejected;
+        }
+        std::mem::swap(&mut ba.r, &mut ba.r_try);
+        std::mem::swap(&mut ba.t, &mut ba.t_try);
+        std::mem::swap(&mut ba.x, &mut ba.x_try);
+        ba.scale = ba.scale_try;
+        let rel = (self.cost - new_cost) / self.cost.max(1e-300);
+        self.cost = ba.linearise(self.cams, problem);
+        StepTrial::Accepted {
+            converged: rel < 1e-8 || dp.norm() < 1e-12,
+        }
+    }
+}
+
 /// One observation for [`refine_pose`]: a known point (in the reference
 /// frame the pose maps from) seen by `camera` at `pixel`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -865,6 +880,73 @@ pub struct PoseRefinement {
     pub inliers: usize,
 }
 
+/// `(cost, n, sum e^2, H, g)` of [`refine_pose`]'s cost at a pose.
+type PoseEval = (f64, usize, f64, Matrix6<f64>, Vector6<f64>);
+
+/// The motion-only refinement as an [`LmProblem`]; `eval(r, t, gate, jac)`
+/// is its cost (with `H` and `g` when `jac`).
+struct PoseLm<'a, F> {
+    eval: &'a F,
+    r: Rotation3<f64>,
+    t: Vector3<f64>,
+    /// Errors above the outlier limit are dropped (from the third try on,
+    /// once the pose has settled).
+    gate: bool,
+    cost: f64,
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    step: Vector6<f64>,
+}
+
+impl<F> LmProblem for PoseLm<'_, F>
+where
+    F: Fn(&Rotation3<f64>, &Vector3<f64>, bool, bool) -> PoseEval,
+{
+    fn begin_try(&mut self, index: u32) {
+        if index == 2 && !self.gate {
+            // Gate the outliers once the pose has settled.
+            self.gate = true;
+            (self.cost, _, _, self.h, self.g) = (self.eval)(&self.r, &self.t, true, true);
+        }
+    }
+
+    /// Marquardt damping `lambda H_kk + 1e-12` on the diagonal.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let mut hd = self.h;
+        for d in 0..6 {
+            hd[(d, d)] += lambda * hd[(d, d)] + 1e-12;
+        }
+        let Some(ch) = hd.cholesky() else {
+            return StepSolve::Singular;
+        };
+        let d = ch.solve(&-self.g);
+        if !d.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.step = d;
+        StepSolve::Solved
+    }
+
+    /// Accepted when the cost falls with at least
+    /// [`MIN_POSE_OBSERVATIONS`] left; converged (once gated) when the
+    /// relative decrease is below 1e-10.
+    fn try_step(&mut self) -> StepTrial {
+        let d = &self.step;
+        let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
+        let r_new = rot * self.r;
+        let t_new = rot * self.t + Vector3::new(d[3], d[4], d[5]);
+        let (c_new, n_new, _, h_new, g_new) = (self.eval)(&r_new, &t_new, self.gate, true);
+        if !(c_new < self.cost && n_new >= MIN_POSE_OBSERVATIONS) {
+            return StepTrial::Rejected;
+        }
+        let rel = (self.cost - c_new) / self.cost.max(1e-300);
+        (self.r, self.t, self.cost, self.h, self.g) = (r_new, t_new, c_new, h_new, g_new);
+        StepTrial::Accepted {
+            converged: rel < 1e-10 && self.gate,
+        }
+    }
+}
+
 /// Fewest inliers [`refine_pose`] accepts.
 pub const MIN_POSE_OBSERVATIONS: usize = 12;
 
@@ -880,10 +962,10 @@ pub fn refine_pose(
     obs: &[PoseObservation],
     opts: &BaOptions,
 ) -> Option<PoseRefinement> {
-    let delta = opts.loss_scale_px;
+    let loss: RobustLoss = opts.loss.with_scale(opts.loss_scale_px);
     let limit2 = opts.outlier_px * opts.outlier_px;
-    let mut r = t_rig_ref.rotation.to_rotation_matrix();
-    let mut t = t_rig_ref.translation.vector;
+    let r = t_rig_ref.rotation.to_rotation_matrix();
+    let t = t_rig_ref.translation.vector;
     // cost, H, g at (r, t); `gate`: drop errors above the outlier limit.
     let eval = |r: &Rotation3<f64>, t: &Vector3<f64>, gate: bool, jac: bool| {
         let (mut h, mut g) = (Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
@@ -901,7 +983,7 @@ pub fn refine_pose(
             if !e2.is_finite() || (gate && e2 > limit2) {
                 continue;
             }
-            let (rho, wt) = opts.loss.eval(e2, delta);
+            let (rho, wt) = loss.evaluate(e2);
             cost += rho;
             sq += e2;
             n += 1;
@@ -921,46 +1003,29 @@ pub fn refine_pose(
         return None;
     }
     let initial_rms_px = (sq0 / n0 as f64).sqrt();
-    let mut lambda = 1e-4;
-    let iterations = opts.iterations.max(1) * 2;
-    let mut gate = false;
-    let (mut cost, _, _, mut h, mut g) = eval(&r, &t, gate, true);
-    for it in 0..iterations {
-        if it == 2 && !gate {
-            // Gate the outliers once the pose has settled.
-            gate = true;
-            (cost, _, _, h, g) = eval(&r, &t, gate, true);
-        }
-        let mut hd = h;
-        for d in 0..6 {
-            hd[(d, d)] += lambda * hd[(d, d)] + 1e-12;
-        }
-        let Some(ch) = hd.cholesky() else {
-            lambda *= 10.0;
-            continue;
-        };
-        let d = ch.solve(&-g);
-        if !d.iter().all(|v| v.is_finite()) {
-            return None;
-        }
-        let rot = Rotation3::new(Vector3::new(d[0], d[1], d[2]));
-        let r_new = rot * r;
-        let t_new = rot * t + Vector3::new(d[3], d[4], d[5]);
-        let (c_new, n_new, _, h_new, g_new) = eval(&r_new, &t_new, gate, true);
-        if c_new < cost && n_new >= MIN_POSE_OBSERVATIONS {
-            let rel = (cost - c_new) / cost.max(1e-300);
-            (r, t, cost, h, g) = (r_new, t_new, c_new, h_new, g_new);
-            lambda = (lambda * 0.1).max(1e-9);
-            if rel < 1e-10 && gate {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e8 {
-                break;
-            }
-        }
+    let (cost, _, _, h, g) = eval(&r, &t, false, true);
+    let mut pose_lm = PoseLm {
+        eval: &eval,
+        r,
+        t,
+        gate: false,
+        cost,
+        h,
+        g,
+        step: Vector6::zeros(),
+    };
+    let settings = LmSettings {
+        max_tries: opts.iterations.max(1) * 2,
+        initial_lambda: 1e-4,
+        min_lambda: 1e-9,
+        max_lambda: 1e8,
+        stop_on_singular: false,
+        non_finite: NonFiniteStep::Stop,
+    };
+    if lm::minimize(&mut pose_lm, &settings).stop == LmStop::NonFiniteStep {
+        return None;
     }
+    let (r, t) = (pose_lm.r, pose_lm.t);
     let (_, n, sq, _, _) = eval(&r, &t, true, false);
     if n < MIN_POSE_OBSERVATIONS {
         return None;
@@ -1062,376 +1127,5 @@ pub fn perturb_window(prob: &mut BaProblem, fixed: usize, pose_m: f64, point_m: 
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
-    fn cams() -> Vec<BaCamera> {
-        BaCamera::from_rig(&Rig::builtin_uav())
-    }
-
-    fn rms_all(cams: &[BaCamera], prob: &BaProblem) -> f64 {
-        let (mut s, mut n) = (0.0, 0usize);
-        for o in prob.observations.iter().filter(|o| o.inlier) {
-            if let Some(e2) = reprojection_error2(
-                cams,
-                &prob.poses[o.pose as usize],
-                &prob.points[o.point as usize],
-                o,
-            ) {
-                s += e2;
-                n += 1;
-            }
-        }
-        (s / n.max(1) as f64).sqrt()
-    }
-
-    #[test]
-    fn jacobians_match_finite_differences() {
-        let cams = cams();
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let mut checked = 0;
-        for _ in 0..2000 {
-            let r = Rotation3::new(Vector3::new(
-                rng.gen_range(-0.3..0.3),
-                rng.gen_range(-0.3..0.3),
-                rng.gen_range(-0.3..0.3),
-            ));
-            let t = Vector3::new(
-                rng.gen_range(-1.0..1.0),
-                rng.gen_range(-1.0..1.0),
-                rng.gen_range(-1.0..1.0),
-            );
-            let x = Vector3::new(
-                rng.gen_range(-5.0..5.0),
-                rng.gen_range(-5.0..5.0),
-                rng.gen_range(-5.0..5.0),
-            );
-            let k = rng.gen_range(0..cams.len());
-            let f = |r: &Rotation3<f64>, t: &Vector3<f64>, x: &Vector3<f64>| {
-                cams[k].project_rig(&(r * x + t)).map(|p| p.0)
-            };
-            let x_rig = r * x + t;
-            let Some((_, a)) = cams[k].project_rig(&x_rig) else {
-                continue;
-            };
-            if f(&r, &t, &x).is_none_or(|p| !cams[k].model.in_image(&p)) {
-                continue;
-            }
-            let jp_rot = a * -x_rig.cross_matrix();
-            let jl = a * r.matrix();
-            let h = 1e-6;
-            for d in 0..3 {
-                let mut e = Vector3::zeros();
-                e[d] = h;
-                // Rotation (left perturbation).
-                let (rp, rm) = (Rotation3::new(e) * r, Rotation3::new(-e) * r);
-                let (tp, tm) = (Rotation3::new(e) * t, Rotation3::new(-e) * t);
-                let (Some(p1), Some(p2)) = (f(&rp, &tp, &x), f(&rm, &tm, &x)) else {
-                    continue;
-                };
-                let num = (p1 - p2) / (2.0 * h);
-                let ana = jp_rot.column(d);
-                assert!(
-                    (num - ana).norm() < 1e-4 * (1.0 + ana.norm()),
-                    "rot {d}: {num} vs {ana}"
-                );
-                // Translation.
-                let (Some(p1), Some(p2)) = (f(&r, &(t + e), &x), f(&r, &(t - e), &x)) else {
-                    continue;
-                };
-                let num = (p1 - p2) / (2.0 * h);
-                assert!((num - a.column(d)).norm() < 1e-4 * (1.0 + a.column(d).norm()));
-                // Point.
-                let (Some(p1), Some(p2)) = (f(&r, &t, &(x + e)), f(&r, &t, &(x - e))) else {
-                    continue;
-                };
-                let num = (p1 - p2) / (2.0 * h);
-                assert!((num - jl.column(d)).norm() < 1e-4 * (1.0 + jl.column(d).norm()));
-            }
-            checked += 1;
-        }
-        assert!(checked > 30, "{checked}");
-    }
-
-    #[test]
-    fn noise_free_window_converges_to_the_truth() {
-        let cams = cams();
-        let truth = synthetic_window(&cams, 8, 300, 0.0, 1);
-        let mut prob = truth.clone();
-        perturb_window(&mut prob, 2, 0.05, 0.1, 2);
-        let before = rms_all(&cams, &prob);
-        let mut ba = BundleAdjuster::new(BaOptions {
-            iterations: 30,
-            ..BaOptions::default()
-        });
-        let rep = ba.solve(&cams, &mut prob);
-        assert!(rep.solved, "{rep:?}");
-        let after = rms_all(&cams, &prob);
-        assert!(
-            before > 1.0 && after < 1e-6,
-            "{before} -> {after} ({rep:?})"
-        );
-        for (p, q) in prob.poses.iter().zip(&truth.poses) {
-            assert!((p.translation.vector - q.translation.vector).norm() < 1e-6);
-            assert!(p.rotation.angle_to(&q.rotation) < 1e-7);
-        }
-        let worst = prob
-            .points
-            .iter()
-            .zip(&truth.points)
-            .map(|(a, b)| (a - b).norm())
-            .fold(0.0, f64::max);
-        assert!(worst < 1e-4, "{worst}");
-        // The gauge: pose 0 fixed, pose 1 at its distance from pose 0.
-        assert_eq!(prob.poses[0], truth.poses[0]);
-        let dist =
-            |p: &BaProblem| (p.poses[1].translation.vector - p.poses[0].translation.vector).norm();
-        assert!((dist(&prob) - dist(&truth)).abs() < 1e-12);
-        // Both fixed without the distance gauge; a perturbed pose 1 stays.
-        let mut prob = truth.clone();
-        perturb_window(&mut prob, 1, 0.05, 0.1, 3);
-        let start = prob.poses[1];
-        let mut ba = BundleAdjuster::new(BaOptions {
-            iterations: 30,
-            distance_gauge: false,
-            ..BaOptions::default()
-        });
-        assert!(ba.solve(&cams, &mut prob).solved);
-        assert_eq!(prob.poses[..2], [truth.poses[0], start]);
-    }
-
-    /// The cameras with their offsets `t_cam_rig` multiplied by `k`.
-    fn with_offsets_scaled(cams: &[BaCamera], k: f64) -> Vec<BaCamera> {
-        cams.iter()
-            .map(|c| BaCamera {
-                t_cam_rig: c.t_cam_rig * k,
-                ..*c
-            })
-            .collect()
-    }
-
-    #[test]
-    fn offset_scale_is_recovered() {
-        // The window is in units of 1/3 m: its cameras sit 3x farther from
-        // the rig origin (in window units) than the metric offsets say.
-        let metric = cams();
-        let truth_scale = 3.0;
-        let scaled = with_offsets_scaled(&metric, truth_scale);
-        let truth = synthetic_window(&scaled, 8, 300, 0.0, 11);
-        let opts = BaOptions {
-            iterations: 40,
-            estimate_offset_scale: true,
-            ..BaOptions::default()
-        };
-        // Noise-free, started from the metric offsets and perturbed poses:
-        // exact scale, exact poses.
-        let mut prob = truth.clone();
-        perturb_window(&mut prob, 2, 0.02, 0.05, 12);
-        let rep = BundleAdjuster::new(opts).solve(&metric, &mut prob);
-        assert!(rep.solved, "{rep:?}");
-        assert!(
-            (rep.offset_scale - truth_scale).abs() < 1e-6,
-            "{}",
-            rep.offset_scale
-        );
-        assert!(rep.final_rms_px < 1e-6, "{rep:?}");
-        for (p, q) in prob.poses.iter().zip(&truth.poses) {
-            assert!((p.translation.vector - q.translation.vector).norm() < 1e-6);
-        }
-        // With 0.5 px noise: within 5 %, and the plain solve (offsets held at
-        // their metric value) fits worse.
-        let noisy = synthetic_window(&scaled, 8, 300, 0.5, 13);
-        let mut a = noisy.clone();
-        let rep = BundleAdjuster::new(opts).solve(&metric, &mut a);
-        assert!(
-            (rep.offset_scale / truth_scale - 1.0).abs() < 0.05,
-            "{}",
-            rep.offset_scale
-        );
-        // Its standard deviation is finite, small, and covers the error.
-        let sigma = rep.offset_scale_sigma;
-        assert!(sigma > 0.0 && sigma < 0.05 * truth_scale, "{rep:?}");
-        assert!(
-            (rep.offset_scale - truth_scale).abs() < 4.0 * sigma,
-            "{rep:?}"
-        );
-        let mut b = noisy.clone();
-        let plain = BundleAdjuster::new(BaOptions {
-            estimate_offset_scale: false,
-            ..opts
-        })
-        .solve(&metric, &mut b);
-        assert_eq!(plain.offset_scale, 1.0);
-        assert!(rep.final_rms_px < plain.final_rms_px, "{rep:?} {plain:?}");
-        // A central rig (no offsets) says nothing about the scale: it stays.
-        let central: Vec<BaCamera> = metric
-            .iter()
-            .map(|c| BaCamera {
-                t_cam_rig: Vector3::zeros(),
-                ..*c
-            })
-            .collect();
-        let mut c = synthetic_window(&central, 6, 200, 0.3, 14);
-        let rep = BundleAdjuster::new(opts).solve(&central, &mut c);
-        assert!(rep.solved && rep.offset_scale == 1.0, "{rep:?}");
-        assert!(rep.offset_scale_sigma > 1.0, "{rep:?}");
-    }
-
-    #[test]
-    fn offset_scale_sigma_is_consistent_over_seeds() {
-        // NEES of the offset scale over noisy windows: the mean of
-        // ((s - s_true) / sigma)^2 is 1 for a consistent sigma (chi-square,
-        // 1 dof; 30 samples: 0.45-1.8 at about 99 %).
-        let metric = cams();
-        let truth_scale = 3.0;
-        let scaled = with_offsets_scaled(&metric, truth_scale);
-        let opts = BaOptions {
-            iterations: 40,
-            estimate_offset_scale: true,
-            ..BaOptions::default()
-        };
-        let mut nees = 0.0;
-        let n = 30;
-        for seed in 0..n {
-            let mut prob = synthetic_window(&scaled, 8, 300, 0.5, 100 + seed);
-            let rep = BundleAdjuster::new(opts).solve(&metric, &mut prob);
-            assert!(rep.solved, "{rep:?}");
-            let z = (rep.offset_scale - truth_scale) / rep.offset_scale_sigma;
-            nees += z * z;
-        }
-        nees /= n as f64;
-        eprintln!("offset-scale NEES {nees:.2} over {n} windows");
-        assert!((0.45..=1.8).contains(&nees), "offset-scale NEES {nees}");
-    }
-
-    #[test]
-    fn noise_lowers_the_error_and_a_gross_outlier_is_rejected() {
-        let cams = cams();
-        let truth = synthetic_window(&cams, 10, 400, 0.5, 3);
-        let mut prob = truth.clone();
-        // Noisy observations of the true geometry; perturb the estimates.
-        perturb_window(&mut prob, 2, 0.03, 0.05, 4);
-        // One gross outlier.
-        prob.observations[17].pixel += Vector2::new(40.0, -25.0);
-        let before = rms_all(&cams, &prob);
-        let mut ba = BundleAdjuster::new(BaOptions::default());
-        let rep = ba.solve(&cams, &mut prob);
-        assert!(rep.solved);
-        assert!(!prob.observations[17].inlier, "{rep:?}");
-        assert!(rep.outliers >= 1 && rep.outliers < 20, "{rep:?}");
-        let after = rms_all(&cams, &prob);
-        assert!(after < 0.75 && after < 0.2 * before, "{before} -> {after}");
-        assert!(rep.final_rms_px < rep.initial_rms_px);
-        // Poses near the truth (0.5 px noise): millimetres.
-        for (p, q) in prob.poses.iter().zip(&truth.poses) {
-            assert!((p.translation.vector - q.translation.vector).norm() < 0.01);
-        }
-    }
-
-    #[test]
-    fn degenerate_windows_do_not_diverge_or_panic() {
-        let cams = cams();
-        let mut ba = BundleAdjuster::new(BaOptions::default());
-        // One pose; two poses (both fixed); no points.
-        let truth = synthetic_window(&cams, 6, 100, 0.3, 6);
-        for n in [1usize, 2] {
-            let mut p = truth.clone();
-            p.poses.truncate(n);
-            p.observations.retain(|o| (o.pose as usize) < n);
-            let before = p.clone();
-            assert!(!ba.solve(&cams, &mut p).solved);
-            assert_eq!(p.poses, before.poses);
-        }
-        let mut empty = BaProblem {
-            poses: truth.poses.clone(),
-            ..BaProblem::default()
-        };
-        assert!(!ba.solve(&cams, &mut empty).solved);
-        // Too few points.
-        let mut few = truth.clone();
-        few.observations.retain(|o| o.point < 2);
-        assert!(!ba.solve(&cams, &mut few).solved);
-        assert_eq!(few.poses, truth.poses);
-        // Every point at (near) infinity: the poses must not run away.
-        let mut far = truth.clone();
-        for x in far.points.iter_mut() {
-            *x *= 1e6;
-        }
-        for o in far.observations.iter_mut() {
-            let x = far.points[o.point as usize];
-            let pose = far.poses[o.pose as usize];
-            let x_rig = pose.inverse_transform_point(&x.into()).coords;
-            let c = &cams[o.camera as usize];
-            match c.model.project(&(c.r_cam_rig * x_rig + c.t_cam_rig)) {
-                Some(px) => o.pixel = px,
-                None => o.inlier = false,
-            }
-        }
-        let rep = ba.solve(&cams, &mut far);
-        for (p, q) in far.poses.iter().zip(&truth.poses) {
-            assert!(p.translation.vector.iter().all(|v| v.is_finite()));
-            assert!(
-                (p.translation.vector - q.translation.vector).norm() < 0.5,
-                "{rep:?}"
-            );
-        }
-        // NaN input.
-        let mut nan = truth.clone();
-        nan.points[3] = Vector3::new(f64::NAN, 0.0, 1.0);
-        nan.observations[0].pixel.x = f64::NAN;
-        let rep = ba.solve(&cams, &mut nan);
-        assert!(rep.solved);
-        assert!(nan
-            .poses
-            .iter()
-            .all(|p| p.translation.vector.iter().all(|v| v.is_finite())));
-        // Bad indices.
-        let mut bad = truth.clone();
-        bad.observations[0].pose = 99;
-        bad.observations[1].camera = 9;
-        let _ = ba.solve(&cams, &mut bad);
-    }
-
-    #[test]
-    fn motion_only_refinement_recovers_a_pose() {
-        let cams = cams();
-        let truth = synthetic_window(&cams, 3, 300, 0.0, 8);
-        let p = 2usize;
-        let obs: Vec<PoseObservation> = truth
-            .observations
-            .iter()
-            .filter(|o| o.pose as usize == p)
-            .map(|o| PoseObservation {
-                camera: o.camera,
-                point: truth.points[o.point as usize],
-                pixel: o.pixel,
-            })
-            .collect();
-        let gt = truth.poses[p].inverse();
-        let start = Isometry3::from_parts(
-            Translation3::new(0.05, -0.03, 0.04),
-            UnitQuaternion::from_scaled_axis(Vector3::new(0.01, -0.01, 0.005)),
-        ) * gt;
-        let opts = BaOptions::default();
-        let r = refine_pose(&cams, &start, &obs, &opts).unwrap();
-        assert!(
-            (r.t_rig_ref.translation.vector - gt.translation.vector).norm() < 1e-8,
-            "{r:?}"
-        );
-        assert!(r.final_rms_px < 1e-6 && r.initial_rms_px > 1.0);
-        // With outliers among the observations.
-        let mut bad = obs.clone();
-        for o in bad.iter_mut().step_by(10) {
-            o.pixel += Vector2::new(30.0, 20.0);
-        }
-        let r = refine_pose(&cams, &start, &bad, &opts).unwrap();
-        assert!(
-            (r.t_rig_ref.translation.vector - gt.translation.vector).norm() < 1e-6,
-            "{r:?}"
-        );
-        // Too few observations.
-        assert!(refine_pose(&cams, &start, &obs[..5], &opts).is_none());
-    }
-}
+#[path = "ba_tests.rs"]
+mod tests;

@@ -34,7 +34,8 @@
 //! [`RobustLoss`]); iteratively reweighted Gauss-Newton with weights
 //! `rho'(s)`: `H = sum rho' J^T J`, `g = sum rho' J^T r`, step
 //! `(H + lambda diag(H)) delta = -g`, accepted when the robust cost
-//! decreases. The information matrix is `H / sigma^2` at the optimum, with
+//! decreases (the shared engine `lm`, settings [`lm_settings`]; the loss is
+//! `robust_loss`). The information matrix is `H / sigma^2` at the optimum, with
 //! `sigma^2 = sum s / (N - 5)` the residual variance (`N` residuals).
 //!
 //! Hand-written: a 5x5 problem with analytic Jacobians, run several times
@@ -45,53 +46,9 @@ use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3
 use crate::geometry::epipolar_error::EpipolarError;
 #[cfg(doc)]
 use crate::geometry::epipolar_error::{angular_error_sq, paper_geometric_error_sq};
+use crate::geometry::lm::{self, LmProblem, LmSettings, NonFiniteStep, StepSolve, StepTrial};
+use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{EstimateError, RelPose};
-
-/// Robust loss on a correspondence's squared error `s` (radians^2); the
-/// scale is in radians (compare with the RANSAC threshold).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub enum RobustLoss {
-    /// `rho(s) = s` (least squares).
-    #[default]
-    Trivial,
-    /// `rho(s) = s` for `s <= k^2`, else `2 k sqrt(s) - k^2`.
-    Huber { scale_rad: f64 },
-    /// `rho(s) = k^2 ln(1 + s / k^2)`.
-    Cauchy { scale_rad: f64 },
-}
-
-impl RobustLoss {
-    /// `(rho(s), rho'(s))`.
-    #[inline]
-    pub fn evaluate(&self, s: f64) -> (f64, f64) {
-        match *self {
-            RobustLoss::Trivial => (s, 1.0),
-            RobustLoss::Huber { scale_rad } => {
-                let k2 = scale_rad * scale_rad;
-                if s <= k2 {
-                    (s, 1.0)
-                } else {
-                    let r = s.sqrt();
-                    (2.0 * scale_rad * r - k2, scale_rad / r)
-                }
-            }
-            RobustLoss::Cauchy { scale_rad } => {
-                let k2 = scale_rad * scale_rad;
-                let u = s / k2;
-                (k2 * u.ln_1p(), 1.0 / (1.0 + u))
-            }
-        }
-    }
-
-    fn is_valid(&self) -> bool {
-        match *self {
-            RobustLoss::Trivial => true,
-            RobustLoss::Huber { scale_rad } | RobustLoss::Cauchy { scale_rad } => {
-                scale_rad.is_finite() && scale_rad > 0.0
-            }
-        }
-    }
-}
 
 /// Options of [`refine_central`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -161,6 +118,26 @@ pub fn tangent_basis(t: &Vector3<f64>) -> Matrix3x2<f64> {
     let u = t.cross(&axis).normalize();
     let v = t.cross(&u);
     Matrix3x2::from_columns(&[u, v])
+}
+
+/// The information `I` over `(d_rot, d_t)` of a pose with unit translation
+/// `t`, expressed at the same rotation with the reversed translation `-t`.
+///
+/// Both poses have the same cost (every epipolar residual only changes
+/// sign), and a step `d` at `t` moves `-t` by `-B(t) d = B(-t) M d` with
+/// `M = -B(-t)^T B(t)` (2x2 orthogonal: both bases span the plane normal to
+/// `t`; for [`tangent_basis`] `M = diag(1, -1)`). With `T = diag(I_3, M)`
+/// the information at `-t` is `T I T^T`: the cross terms between the
+/// rotation and the second direction component, and between the two
+/// direction components, change sign.
+pub fn information_at_reversed_translation(
+    information: &SMatrix<f64, 5, 5>,
+    t: &Vector3<f64>,
+) -> SMatrix<f64, 5, 5> {
+    let m = -tangent_basis(&-t).transpose() * tangent_basis(t);
+    let mut tr = SMatrix::<f64, 5, 5>::identity();
+    tr.fixed_view_mut::<2, 2>(3, 3).copy_from(&m);
+    tr * information * tr.transpose()
 }
 
 /// Accumulated normal equations at one pose.
@@ -608,6 +585,72 @@ fn retract(pose: &RelPose, basis: &Matrix3x2<f64>, delta: &SVector<f64, 5>) -> R
     }
 }
 
+/// The LM engine's settings of the relative-pose refinements (central and
+/// generalized): up to `max_iterations` tries, `lambda` from 1e-4 within
+/// `[1e-12, 1e12]`, a singular system counts against the limit and a
+/// non-finite step ends the run.
+pub(crate) fn lm_settings(max_iterations: usize) -> LmSettings {
+    LmSettings {
+        max_tries: u32::try_from(max_iterations).unwrap_or(u32::MAX),
+        initial_lambda: 1e-4,
+        min_lambda: 1e-12,
+        max_lambda: 1e12,
+        stop_on_singular: true,
+        non_finite: NonFiniteStep::Stop,
+    }
+}
+
+/// The central refinement as an [`LmProblem`]: the estimate, its tangent
+/// basis and normal equations, and the last solved step.
+struct CentralLm<'a> {
+    b_1: &'a [Vector3<f64>],
+    b_2: &'a [Vector3<f64>],
+    mask: Option<&'a [bool]>,
+    opts: &'a CentralRefineOptions,
+    pose: RelPose,
+    basis: Matrix3x2<f64>,
+    cur: Normal,
+    delta: SVector<f64, 5>,
+}
+
+impl LmProblem for CentralLm<'_> {
+    /// Marquardt damping `lambda max(H_kk, 1e-12) + 1e-18` on the diagonal.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let mut a = self.cur.h;
+        for k in 0..5 {
+            a[(k, k)] += lambda * self.cur.h[(k, k)].max(1e-12) + 1e-18;
+        }
+        let Some(chol) = a.cholesky() else {
+            return StepSolve::Singular;
+        };
+        let delta = -chol.solve(&self.cur.g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.delta = delta;
+        StepSolve::Solved
+    }
+
+    /// Accepted when the robust cost falls with at least 5 correspondences
+    /// left; converged when the relative decrease or the step is below the
+    /// options' tolerances.
+    fn try_step(&mut self) -> StepTrial {
+        let cand = retract(&self.pose, &self.basis, &self.delta);
+        let cand_basis = tangent_basis(&cand.translation);
+        let next = accumulate(&cand, &cand_basis, self.b_1, self.b_2, self.mask, self.opts);
+        if !(next.num_used >= 5 && next.cost < self.cur.cost) {
+            return StepTrial::Rejected;
+        }
+        let decrease = self.cur.cost - next.cost;
+        let converged = decrease <= self.opts.function_tolerance * self.cur.cost
+            || self.delta.norm() <= self.opts.step_tolerance;
+        self.pose = cand;
+        self.basis = cand_basis;
+        self.cur = next;
+        StepTrial::Accepted { converged }
+    }
+}
+
 /// Refines `pose0` (translation normalised first) by Levenberg-Marquardt on
 /// the masked correspondences (`mask[i]` true = use; `None` = all).
 ///
@@ -637,12 +680,12 @@ pub fn refine_central(
             "initial translation is zero or not finite",
         ));
     }
-    let mut pose = RelPose {
+    let pose = RelPose {
         rotation: pose0.rotation,
         translation: pose0.translation / tn,
     };
-    let mut basis = tangent_basis(&pose.translation);
-    let mut cur = accumulate(&pose, &basis, b_1, b_2, mask, opts);
+    let basis = tangent_basis(&pose.translation);
+    let cur = accumulate(&pose, &basis, b_1, b_2, mask, opts);
     if cur.num_used < 5 {
         return Err(EstimateError::TooFewPoints {
             got: cur.num_used,
@@ -650,46 +693,18 @@ pub fn refine_central(
         });
     }
     let initial_cost = cur.cost;
-    let mut lambda = 1e-4;
-    let mut iterations = 0;
-    while iterations < opts.max_iterations {
-        iterations += 1;
-        let mut a = cur.h;
-        for k in 0..5 {
-            a[(k, k)] += lambda * cur.h[(k, k)].max(1e-12) + 1e-18;
-        }
-        let Some(chol) = a.cholesky() else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-            continue;
-        };
-        let delta = -chol.solve(&cur.g);
-        if !delta.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        let cand = retract(&pose, &basis, &delta);
-        let cand_basis = tangent_basis(&cand.translation);
-        let next = accumulate(&cand, &cand_basis, b_1, b_2, mask, opts);
-        if next.num_used >= 5 && next.cost < cur.cost {
-            let decrease = cur.cost - next.cost;
-            let converged = decrease <= opts.function_tolerance * cur.cost
-                || delta.norm() <= opts.step_tolerance;
-            pose = cand;
-            basis = cand_basis;
-            cur = next;
-            lambda = (lambda * 0.1).max(1e-12);
-            if converged {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-        }
-    }
+    let mut lm = CentralLm {
+        b_1,
+        b_2,
+        mask,
+        opts,
+        pose,
+        basis,
+        cur,
+        delta: SVector::zeros(),
+    };
+    let report = lm::minimize(&mut lm, &lm_settings(opts.max_iterations));
+    let (pose, cur, iterations) = (lm.pose, lm.cur, report.tries as usize);
     let dof = cur.num_residuals.saturating_sub(5).max(1) as f64;
     Ok(CentralRefinement {
         pose,
@@ -758,14 +773,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
 
-    fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    use crate::geometry::test_support::unit;
 
     /// Tangent-plane noise of `sigma` radians per axis.
     fn perturb(rng: &mut ChaCha8Rng, b: &Vector3<f64>, sigma: f64) -> Vector3<f64> {
@@ -804,6 +812,45 @@ mod tests {
         RelPose {
             rotation: Rotation3::from_scaled_axis(unit(rng) * s) * pose.rotation,
             translation: (pose.translation + unit(rng) * s).normalize(),
+        }
+    }
+
+    /// The information of a pose carried over to the reversed translation
+    /// equals the information computed at the reversed pose, for both
+    /// errors; the one of the unreversed pose does not (the rotation /
+    /// direction cross terms change sign).
+    #[test]
+    fn information_follows_a_reversed_translation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let (pose, b_1, b_2) = scene(&mut rng, 80, 2e-3);
+        let flipped = RelPose {
+            translation: -pose.translation,
+            ..pose
+        };
+        for error in [EpipolarError::Angular, EpipolarError::PaperGeometric] {
+            let opts = CentralRefineOptions {
+                error,
+                max_iterations: 0,
+                ..Default::default()
+            };
+            let at = |p: &RelPose| {
+                refine_central(p, &b_1, &b_2, None, &opts)
+                    .unwrap()
+                    .information()
+            };
+            let (info, info_flipped) = (at(&pose), at(&flipped));
+            let carried = information_at_reversed_translation(&info, &pose.translation);
+            let scale = info_flipped.amax();
+            assert!(
+                (carried - info_flipped).amax() < 1e-9 * scale,
+                "{error:?}: {carried} vs {info_flipped}"
+            );
+            // The unconverted information is measurably wrong.
+            assert!((info - info_flipped).amax() > 1e-3 * scale, "{error:?}");
+            // Only the cross terms of the second direction component move.
+            for (i, j) in [(0, 4), (1, 4), (2, 4), (3, 4)] {
+                assert!((info[(i, j)] + info_flipped[(i, j)]).abs() < 1e-9 * scale);
+            }
         }
     }
 
@@ -865,7 +912,7 @@ mod tests {
         let pose = perturbed(&pose, &mut rng, 0.01);
         let basis = tangent_basis(&pose.translation);
         let mask: Vec<bool> = (0..100).map(|i| i % 4 != 0).collect();
-        for loss in [RobustLoss::Trivial, RobustLoss::Cauchy { scale_rad: 2e-3 }] {
+        for loss in [RobustLoss::Trivial, RobustLoss::Cauchy { scale: 2e-3 }] {
             let opts = CentralRefineOptions {
                 loss,
                 ..Default::default()
@@ -935,12 +982,8 @@ mod tests {
         let init = perturbed(&truth, &mut rng, 0.01);
         let ls = refine_central(&init, &b_1, &b_2, None, &Default::default()).unwrap();
         for loss in [
-            RobustLoss::Huber {
-                scale_rad: 2.0 * sigma,
-            },
-            RobustLoss::Cauchy {
-                scale_rad: 2.0 * sigma,
-            },
+            RobustLoss::Huber { scale: 2.0 * sigma },
+            RobustLoss::Cauchy { scale: 2.0 * sigma },
         ] {
             let opts = CentralRefineOptions {
                 loss,
@@ -979,7 +1022,7 @@ mod tests {
         let nan = vec![Vector3::new(f64::NAN, 0.0, 1.0); 20];
         assert!(refine_central(&truth, &nan, &b_2, None, &o).is_err());
         let bad = CentralRefineOptions {
-            loss: RobustLoss::Cauchy { scale_rad: -1.0 },
+            loss: RobustLoss::Cauchy { scale: -1.0 },
             ..o
         };
         assert!(refine_central(&truth, &b_1, &b_2, None, &bad).is_err());

@@ -57,12 +57,16 @@
 //! magnitude comes only from the offset terms `k_i`: with 0.1 m offsets it
 //! is weakly observable (and unobservable without rotation).
 //!
-//! Levenberg-Marquardt with the robust losses of `refine_central`; the
+//! Levenberg-Marquardt (the shared engine `lm`, same settings as
+//! `refine_central`) with the robust losses of `robust_loss`; the
 //! information matrix is `J^T W J / sigma^2` over
 //! `(d_rot, d_dir, d_log_scale)`.
 use nalgebra::{Matrix3, Matrix3x2, Rotation3, SMatrix, SVector, Vector2, Vector3};
 
-use crate::geometry::refine_central::{tangent_basis, RobustLoss};
+use crate::geometry::lm::{self, LmProblem, StepSolve, StepTrial};
+use crate::geometry::ray_pairs::RayPairs;
+use crate::geometry::refine_central::{lm_settings, tangent_basis};
+use crate::geometry::robust_loss::RobustLoss;
 use crate::geometry::{EstimateError, RelPose};
 
 /// Options of [`refine_generalized`].
@@ -156,13 +160,6 @@ pub(crate) fn generalized_residual(
     res.is_finite().then_some((res, j))
 }
 
-/// Validated per-correspondence camera centre (`None`: skip it).
-#[inline]
-fn centre_of(cam_idx: &[u8], centres: &[Vector3<f64>], i: usize) -> Option<Vector3<f64>> {
-    let c = centres.get(usize::from(*cam_idx.get(i)?))?;
-    c.iter().all(|v| v.is_finite()).then_some(*c)
-}
-
 #[inline]
 fn used(mask: Option<&[bool]>, i: usize) -> bool {
     mask.is_none_or(|m| m.get(i).copied().unwrap_or(false))
@@ -174,10 +171,7 @@ fn used(mask: Option<&[bool]>, i: usize) -> bool {
 pub fn translation_given_rotation(
     rotation: &Rotation3<f64>,
     t_dir: &Vector3<f64>,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: Option<&[bool]>,
 ) -> Option<Vector3<f64>> {
     let r = rotation.matrix();
@@ -190,11 +184,11 @@ pub fn translation_given_rotation(
     let mut a_mat = Matrix3::zeros();
     let mut rhs = Vector3::zeros();
     let mut n = 0;
-    for (i, (b1, b2)) in b_1.iter().zip(b_2).enumerate() {
+    for (i, (b1, b2)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
         if !used(mask, i) {
             continue;
         }
-        let Some(c) = centre_of(cam_idx, centres_rig, i) else {
+        let Some(c) = rays.centre(i) else {
             continue;
         };
         let p = r * b1;
@@ -224,23 +218,19 @@ pub fn translation_given_rotation(
 
 /// Scale `s` of `t = s d` for a fixed direction `d` and rotation, by linear
 /// least squares in the inverse scale (module doc). `None` if undetermined.
-#[allow(clippy::too_many_arguments)]
 pub fn scale_given_direction(
     rotation: &Rotation3<f64>,
     d: &Vector3<f64>,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: Option<&[bool]>,
 ) -> Option<f64> {
     let r = rotation.matrix();
     let (mut num, mut den) = (0.0, 0.0);
-    for (i, (b1, b2)) in b_1.iter().zip(b_2).enumerate() {
+    for (i, (b1, b2)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
         if !used(mask, i) {
             continue;
         }
-        let Some(c) = centre_of(cam_idx, centres_rig, i) else {
+        let Some(c) = rays.centre(i) else {
             continue;
         };
         let p = r * b1;
@@ -268,14 +258,10 @@ struct Normal {
 
 /// Normal equations over `(d_rot, d_dir (2), d_log_scale)` with
 /// `t = s d`: `dt/d_dir = s B`, `dt/d_log_scale = t`.
-#[allow(clippy::too_many_arguments)]
 fn accumulate(
     pose: &RelPose,
     basis: &Matrix3x2<f64>,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres: &[Vector3<f64>],
+    rays: &RayPairs,
     mask: Option<&[bool]>,
     loss: &RobustLoss,
 ) -> Normal {
@@ -289,11 +275,11 @@ fn accumulate(
         h: SMatrix::zeros(),
         g: SVector::zeros(),
     };
-    for (i, (p, q)) in b_1.iter().zip(b_2).enumerate() {
+    for (i, (p, q)) in rays.b_1().iter().zip(rays.b_2()).enumerate() {
         if !used(mask, i) {
             continue;
         }
-        let Some(c) = centre_of(cam_idx, centres, i) else {
+        let Some(c) = rays.centre(i) else {
             continue;
         };
         let Some((res, jc)) = generalized_residual(r, t, p, &c, q, &c) else {
@@ -323,9 +309,66 @@ fn accumulate(
     out
 }
 
-/// Refines `pose0` with the true camera offsets: `cam_idx[i]` indexes
-/// `centres_rig` for correspondence `i` (seen by that camera in both frame
-/// sets). `inliers` selects the correspondences (`None` = all); ones with an
+/// The generalized refinement as an [`LmProblem`] (same engine settings as
+/// the central one, `refine_central::lm_settings`).
+struct GeneralizedLm<'a> {
+    rays: &'a RayPairs<'a>,
+    inliers: Option<&'a [bool]>,
+    loss: &'a RobustLoss,
+    opts: &'a GeneralizedRefineOptions,
+    pose: RelPose,
+    basis: Matrix3x2<f64>,
+    cur: Normal,
+    delta: SVector<f64, 6>,
+}
+
+impl LmProblem for GeneralizedLm<'_> {
+    /// Marquardt damping `lambda max(H_kk, 1e-12) + 1e-18` on the diagonal.
+    fn solve_damped(&mut self, lambda: f64) -> StepSolve {
+        let mut a = self.cur.h;
+        for k in 0..6 {
+            a[(k, k)] += lambda * self.cur.h[(k, k)].max(1e-12) + 1e-18;
+        }
+        let Some(chol) = a.cholesky() else {
+            return StepSolve::Singular;
+        };
+        let delta = -chol.solve(&self.cur.g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return StepSolve::NonFinite;
+        }
+        self.delta = delta;
+        StepSolve::Solved
+    }
+
+    /// Accepted when the robust cost falls with at least 6 correspondences
+    /// left; converged on the options' tolerances.
+    fn try_step(&mut self) -> StepTrial {
+        let delta = &self.delta;
+        let s_old = self.pose.translation.norm();
+        let d_old = self.pose.translation / s_old;
+        let d_new = (d_old + self.basis * Vector2::new(delta[3], delta[4])).normalize();
+        let s_new = s_old * delta[5].clamp(-2.0, 2.0).exp();
+        let cand = RelPose {
+            rotation: Rotation3::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2]))
+                * self.pose.rotation,
+            translation: d_new * s_new,
+        };
+        let cand_basis = tangent_basis(&d_new);
+        let next = accumulate(&cand, &cand_basis, self.rays, self.inliers, self.loss);
+        if !(next.num_used >= 6 && next.cost < self.cur.cost) {
+            return StepTrial::Rejected;
+        }
+        let converged = self.cur.cost - next.cost <= self.opts.function_tolerance * self.cur.cost
+            || delta.norm() <= self.opts.step_tolerance;
+        self.pose = cand;
+        self.basis = cand_basis;
+        self.cur = next;
+        StepTrial::Accepted { converged }
+    }
+}
+
+/// Refines `pose0` with the true camera offsets of `rays` (correspondence
+/// `i` seen by camera `cam_idx[i]` in both frame sets). `inliers` selects the correspondences (`None` = all); ones with an
 /// out-of-range camera index or a non-finite residual are skipped.
 ///
 /// The translation is parameterised as `t = s d`, `d` on the unit sphere
@@ -336,38 +379,15 @@ fn accumulate(
 /// `opts.init_translation`, `s` is first [`scale_given_direction`] along
 /// `d = pose0.translation / |pose0.translation|`.
 ///
-/// Errors: length mismatch (bearings or camera indices), zero or non-finite
-/// initial translation, fewer than 6 usable correspondences, invalid loss
+/// Errors: zero or non-finite initial translation, fewer than 6 usable correspondences, invalid loss
 /// scale.
-#[allow(clippy::too_many_arguments)]
 pub fn refine_generalized(
     pose0: &RelPose,
-    b_1: &[Vector3<f64>],
-    b_2: &[Vector3<f64>],
-    cam_idx: &[u8],
-    centres_rig: &[Vector3<f64>],
+    rays: &RayPairs,
     inliers: Option<&[bool]>,
     opts: &GeneralizedRefineOptions,
 ) -> Result<GeneralizedEstimate, EstimateError> {
-    if b_1.len() != b_2.len() {
-        return Err(EstimateError::LengthMismatch {
-            len_1: b_1.len(),
-            len_2: b_2.len(),
-        });
-    }
-    if cam_idx.len() != b_1.len() {
-        return Err(EstimateError::LengthMismatch {
-            len_1: b_1.len(),
-            len_2: cam_idx.len(),
-        });
-    }
-    let loss_ok = match opts.loss {
-        RobustLoss::Trivial => true,
-        RobustLoss::Huber { scale_rad } | RobustLoss::Cauchy { scale_rad } => {
-            scale_rad.is_finite() && scale_rad > 0.0
-        }
-    };
-    if !loss_ok {
+    if !opts.loss.is_valid() {
         return Err(EstimateError::Degenerate(
             "robust loss scale must be positive",
         ));
@@ -381,25 +401,17 @@ pub fn refine_generalized(
     let dir = pose0.translation / tn;
     let mut scale = tn;
     if opts.init_translation {
-        if let Some(s) = scale_given_direction(
-            &pose0.rotation,
-            &dir,
-            b_1,
-            b_2,
-            cam_idx,
-            centres_rig,
-            inliers,
-        ) {
+        if let Some(s) = scale_given_direction(&pose0.rotation, &dir, rays, inliers) {
             scale = s;
         }
     }
-    let mut pose = RelPose {
+    let pose = RelPose {
         rotation: pose0.rotation,
         translation: dir * scale,
     };
     let loss = &opts.loss;
-    let mut basis = tangent_basis(&dir);
-    let mut cur = accumulate(&pose, &basis, b_1, b_2, cam_idx, centres_rig, inliers, loss);
+    let basis = tangent_basis(&dir);
+    let cur = accumulate(&pose, &basis, rays, inliers, loss);
     if cur.num_used < 6 {
         return Err(EstimateError::TooFewPoints {
             got: cur.num_used,
@@ -407,62 +419,18 @@ pub fn refine_generalized(
         });
     }
     let initial_cost = cur.cost;
-    let mut lambda = 1e-4;
-    let mut iterations = 0;
-    while iterations < opts.max_iterations {
-        iterations += 1;
-        let mut a = cur.h;
-        for k in 0..6 {
-            a[(k, k)] += lambda * cur.h[(k, k)].max(1e-12) + 1e-18;
-        }
-        let Some(chol) = a.cholesky() else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-            continue;
-        };
-        let delta = -chol.solve(&cur.g);
-        if !delta.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        let s_old = pose.translation.norm();
-        let d_old = pose.translation / s_old;
-        let d_new = (d_old + basis * Vector2::new(delta[3], delta[4])).normalize();
-        let s_new = s_old * delta[5].clamp(-2.0, 2.0).exp();
-        let cand = RelPose {
-            rotation: Rotation3::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2]))
-                * pose.rotation,
-            translation: d_new * s_new,
-        };
-        let cand_basis = tangent_basis(&d_new);
-        let next = accumulate(
-            &cand,
-            &cand_basis,
-            b_1,
-            b_2,
-            cam_idx,
-            centres_rig,
-            inliers,
-            loss,
-        );
-        if next.num_used >= 6 && next.cost < cur.cost {
-            let converged = cur.cost - next.cost <= opts.function_tolerance * cur.cost
-                || delta.norm() <= opts.step_tolerance;
-            pose = cand;
-            basis = cand_basis;
-            cur = next;
-            lambda = (lambda * 0.1).max(1e-12);
-            if converged {
-                break;
-            }
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-        }
-    }
+    let mut lm = GeneralizedLm {
+        rays,
+        inliers,
+        loss,
+        opts,
+        pose,
+        basis,
+        cur,
+        delta: SVector::zeros(),
+    };
+    let report = lm::minimize(&mut lm, &lm_settings(opts.max_iterations));
+    let (pose, cur, iterations) = (lm.pose, lm.cur, report.tries as usize);
     let residual_variance = cur.sum_sq / (cur.num_used.saturating_sub(6).max(1) as f64);
     let information = if residual_variance > 0.0 && residual_variance.is_finite() {
         cur.h / residual_variance
@@ -502,14 +470,7 @@ pub(crate) mod tests {
         (2.0 * d.min(1.0).asin()).to_degrees()
     }
 
-    pub(crate) fn unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
-        Vector3::new(
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-            rng.sample(StandardNormal),
-        )
-        .normalize()
-    }
+    pub(crate) use crate::geometry::test_support::unit;
 
     pub(crate) fn tangent_noise(
         rng: &mut ChaCha8Rng,
@@ -541,6 +502,12 @@ pub(crate) mod tests {
         pub b_2: Vec<Vector3<f64>>,
         pub cam: Vec<u8>,
         pub centres: Vec<Vector3<f64>>,
+    }
+
+    impl GenScene {
+        pub(crate) fn rays(&self) -> RayPairs<'_> {
+            RayPairs::new(&self.b_1, &self.b_2, &self.cam, &self.centres).unwrap()
+        }
     }
 
     pub(crate) fn gen_scene(
@@ -646,10 +613,7 @@ pub(crate) mod tests {
             let t = translation_given_rotation(
                 &truth.rotation,
                 &truth.translation.normalize(),
-                &s.b_1,
-                &s.b_2,
-                &s.cam,
-                &s.centres,
+                &s.rays(),
                 None,
             )
             .unwrap();
@@ -672,16 +636,7 @@ pub(crate) mod tests {
                 rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.005) * truth.rotation,
                 translation: (truth.translation.normalize() + unit(&mut rng) * 0.02).normalize(),
             };
-            let out = refine_generalized(
-                &start,
-                &s.b_1,
-                &s.b_2,
-                &s.cam,
-                &s.centres,
-                None,
-                &Default::default(),
-            )
-            .unwrap();
+            let out = refine_generalized(&start, &s.rays(), None, &Default::default()).unwrap();
             assert!(
                 rot_err_deg(&out.pose.rotation, &truth.rotation) < 1e-6,
                 "{out:?}"
@@ -705,16 +660,7 @@ pub(crate) mod tests {
                 rotation: Rotation3::from_scaled_axis(unit(&mut rng) * 0.005) * truth.rotation,
                 translation: truth.translation.normalize(),
             };
-            let out = refine_generalized(
-                &start,
-                &s.b_1,
-                &s.b_2,
-                &s.cam,
-                &s.centres,
-                None,
-                &Default::default(),
-            )
-            .unwrap();
+            let out = refine_generalized(&start, &s.rays(), None, &Default::default()).unwrap();
             rot.push(out.pose.rotation_error_deg(&truth));
             tdir.push(out.pose_unit.translation_dir_error_deg(&truth));
             assert!(out.information.cholesky().is_some());
@@ -732,7 +678,8 @@ pub(crate) mod tests {
         let s = gen_scene(&mut rng, 10, 0.0, truth);
         let o = GeneralizedRefineOptions::default();
         let r = |b_1: &[Vector3<f64>], cam: &[u8], mask: Option<&[bool]>| {
-            refine_generalized(&truth, b_1, &s.b_2, cam, &s.centres, mask, &o)
+            RayPairs::new(b_1, &s.b_2, cam, &s.centres)
+                .and_then(|rays| refine_generalized(&truth, &rays, mask, &o))
         };
         assert!(matches!(
             r(&s.b_1[..9], &s.cam, None),
@@ -759,8 +706,6 @@ pub(crate) mod tests {
             translation: Vector3::new(f64::NAN, 0.0, 0.0),
             ..truth
         };
-        assert!(
-            refine_generalized(&nan_pose, &s.b_1, &s.b_2, &s.cam, &s.centres, None, &o).is_err()
-        );
+        assert!(refine_generalized(&nan_pose, &s.rays(), None, &o).is_err());
     }
 }

@@ -79,7 +79,7 @@ use nalgebra::{Isometry3, Point3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::ba::{
-    BaCamera, BaObservation, BaOptions, BaProblem, BaReport, BundleAdjuster, RobustLoss,
+    BaCamera, BaObservation, BaOptions, BaProblem, BaReport, BundleAdjuster, LossKind,
 };
 use crate::geometry::rig::Rig;
 
@@ -100,7 +100,7 @@ pub struct BaConfig {
     /// Levenberg-Marquardt iterations per solve.
     pub iterations: u32,
     /// Robust loss: `huber` or `cauchy`.
-    pub loss: RobustLoss,
+    pub loss: LossKind,
     /// Scale of the robust loss, pixels.
     pub loss_scale_px: f64,
     /// Observations with a larger reprojection error after a solve are
@@ -127,7 +127,7 @@ impl Default for BaConfig {
             fixed_keyframes: 2,
             distance_gauge: true,
             iterations: 10,
-            loss: RobustLoss::Huber,
+            loss: LossKind::Huber,
             loss_scale_px: 1.0,
             outlier_px: 3.0,
             refine_frames: true,

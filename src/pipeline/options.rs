@@ -58,7 +58,7 @@ pub struct EstimatorConfig {
 impl Default for EstimatorConfig {
     fn default() -> Self {
         Self {
-            ransac_threshold_px: 1.5,
+            ransac_threshold_px: crate::geometry::ransac::DEFAULT_THRESHOLD_PX,
             ransac_confidence: 0.999,
             ransac_max_iterations: 1000,
             ransac_min_iterations: 10,

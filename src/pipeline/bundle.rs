@@ -394,6 +394,28 @@ pub struct BaCorrection {
     pub seq: u64,
 }
 
+impl BaCorrection {
+    /// The odometry's current keyframe (`kf_ba_id` in the window, 0: none)
+    /// after the correction: the solved pose if it is the newest solved
+    /// keyframe, `C T_world_K` if it came later, `None` (the correction is
+    /// held) if it is not in the window or older than the newest solved one
+    /// (module doc, "Result").
+    pub fn keyframe_pose(
+        &self,
+        kf_ba_id: u64,
+        t_world_kf: &Isometry3<f64>,
+    ) -> Option<Isometry3<f64>> {
+        if kf_ba_id == 0 || kf_ba_id < self.newest_id {
+            return None;
+        }
+        Some(if kf_ba_id == self.newest_id {
+            self.newest_pose
+        } else {
+            self.c_world * t_world_kf
+        })
+    }
+}
+
 impl BaWindow {
     pub fn new(cfg: &BaConfig, rig: &Rig) -> Self {
         Self {
@@ -766,3 +788,7 @@ impl BaWindow {
         self.records.is_empty()
     }
 }
+
+#[cfg(test)]
+#[path = "bundle_tests.rs"]
+mod tests;

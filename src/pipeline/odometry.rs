@@ -918,14 +918,13 @@ impl Odometry {
                 "offset scale window"
             );
         }
-        if !self.has_kf || self.kf.ba_id < c.newest_id || self.kf.ba_id == 0 {
+        if !self.has_kf {
             return;
         }
-        self.kf.t_world_rig = if self.kf.ba_id == c.newest_id {
-            c.newest_pose
-        } else {
-            c.c_world * self.kf.t_world_rig
+        let Some(t_world_kf) = c.keyframe_pose(self.kf.ba_id, &self.kf.t_world_rig) else {
+            return;
         };
+        self.kf.t_world_rig = t_world_kf;
         self.last_pose = c.c_world * self.last_pose;
         if b.config().update_structure {
             let inv = self.kf.t_world_rig.inverse();

@@ -61,7 +61,7 @@ use super::structure::{
 use super::{PoseEstimate, PoseStatus, MAX_CAMERAS};
 use crate::config::Rig;
 use crate::geometry::ba::{refine_pose, PoseObservation};
-use crate::geometry::rig_motion::{RigMotion, RigMotionEstimator};
+use crate::geometry::rig_motion::{camera_angles_rad, RigMotion, RigMotionEstimator};
 use crate::geometry::scale::{integrate, scale_ratio};
 use crate::geometry::{angle_between_deg, RelPose};
 
@@ -168,8 +168,10 @@ pub struct Odometry {
     /// Camera centres in the rig frame, metres (see [`Odometry::centres`]).
     metric_centres: Vec<Vector3<f64>>,
     n_cams: usize,
-    sigma_rad: f64,
-    threshold_rad: f64,
+    /// `odometry.bearing_sigma_px` per camera focal, radians.
+    sigma_rad: [f64; MAX_CAMERAS],
+    /// `estimator.ransac_threshold_px` per camera focal, radians.
+    threshold_rad: [f64; MAX_CAMERAS],
     kf: Keyframe,
     next: Keyframe,
     has_kf: bool,
@@ -203,6 +205,23 @@ pub struct Odometry {
     pose_obs: Vec<PoseObservation>,
 }
 
+/// One inlier angle for the fallback covariance of a motion whose inliers
+/// come from cameras with their own angles (`per_cam[k]` inliers at
+/// `threshold_rad[k]`): the angle whose information equals theirs summed,
+/// `sqrt(n / sum(n_k / tau_k^2))`; the common angle when the cameras share one.
+fn inlier_threshold_rad(per_cam: &[usize; MAX_CAMERAS], threshold_rad: &[f64; MAX_CAMERAS]) -> f64 {
+    let used = || (0..MAX_CAMERAS).filter(|&k| per_cam[k] > 0);
+    let first = used().next().map_or(threshold_rad[0], |k| threshold_rad[k]);
+    if used().all(|k| threshold_rad[k] == first) {
+        return first;
+    }
+    let (n, info) = used().fold((0.0, 0.0), |(n, info), k| {
+        let c = per_cam[k] as f64;
+        (n + c, info + c / (threshold_rad[k] * threshold_rad[k]))
+    });
+    (n / info).sqrt()
+}
+
 /// Largest difference between the refined and the epipolar translation
 /// accepted, as a fraction of the keyframe distance (plus 2 cm).
 const MAX_REFINE_SHIFT: f64 = 0.3;
@@ -221,7 +240,10 @@ impl Odometry {
         let n_cams = rig.cameras.len().min(MAX_CAMERAS);
         let per_cam = opts.tracker.max_features.max(1) as usize;
         let cap = per_cam * n_cams;
-        let focal = rig.mean_focal_px().max(1e-9);
+        let per_camera = |px: f64| {
+            let a = camera_angles_rad(px, rig);
+            std::array::from_fn(|k| a.get(k).copied().unwrap_or(f64::INFINITY))
+        };
         Self {
             opts: opts.odometry.clone(),
             initial_baseline_m: opts.estimator.initial_baseline_m,
@@ -229,8 +251,8 @@ impl Odometry {
             estimator: RigMotionEstimator::new(&opts.estimator, rig),
             metric_centres: rig.centres_rig(),
             n_cams,
-            sigma_rad: opts.odometry.bearing_sigma_px / focal,
-            threshold_rad: opts.estimator.ransac_threshold_px / focal,
+            sigma_rad: per_camera(opts.odometry.bearing_sigma_px),
+            threshold_rad: per_camera(opts.estimator.ransac_threshold_px),
             kf: Keyframe::new(n_cams, per_cam),
             next: Keyframe::new(n_cams, per_cam),
             has_kf: false,
@@ -591,7 +613,8 @@ impl Odometry {
             }
         }
         let pose_c = integrate(&self.kf.t_world_rig, &rel, scale);
-        let mut cov_rel = relative_covariance(&m.information, m.num_inliers, self.threshold_rad);
+        let threshold_rad = inlier_threshold_rad(&per_cam, &self.threshold_rad);
+        let mut cov_rel = relative_covariance(&m.information, m.num_inliers, threshold_rad);
         for i in 0..3 {
             cov_rel[(i, i)] += MODEL_ROT_SIGMA_RAD * MODEL_ROT_SIGMA_RAD;
         }
@@ -685,7 +708,7 @@ impl Odometry {
                 &f.point,
                 f.var,
                 &self.b_c[j],
-                self.sigma_rad,
+                self.sigma_rad[k],
             ) {
                 self.obs.push(o);
             }
@@ -719,7 +742,7 @@ impl Odometry {
                     &centres[k],
                     &self.b_k[j],
                     &self.b_c[j],
-                    self.sigma_rad,
+                    self.sigma_rad[k],
                 ) else {
                     continue;
                 };
@@ -787,7 +810,7 @@ impl Odometry {
                                 &centre,
                                 &self.b_k[j],
                                 &self.b_c[j],
-                                self.sigma_rad,
+                                self.sigma_rad[k],
                             )
                             .filter(|t| t.angle_rad >= min_angle)
                         };

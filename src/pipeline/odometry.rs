@@ -41,6 +41,14 @@
 //!    next frame set with enough features becomes the first keyframe of a new
 //!    trajectory anchored at the last pose.
 //!
+//! # State
+//! [`Odometry`] holds its settings (fixed at construction), its [`State`]
+//! (initialising: no keyframe; tracking; lost: a keyframe but the last
+//! motions failed, with their count), the current keyframe and trajectory
+//! (last pose, covariance, speed) and a scratch struct of per-frame-set
+//! buffers. Thresholds and bearing sigmas are per camera: pixels over each
+//! camera's own focal length (`rig_motion` module doc).
+//!
 //! Covariances: [`covariance`](super::covariance). Every buffer is sized at
 //! construction or grows to the feature count once; the steady state does
 //! not allocate.
@@ -159,12 +167,11 @@ pub struct OdometryStats {
     pub refined: u64,
 }
 
-/// The estimation stage's state (see module doc).
-pub struct Odometry {
+/// Settings fixed at construction.
+struct Settings {
     opts: OdometryConfig,
     initial_baseline_m: f64,
     min_inliers: usize,
-    estimator: RigMotionEstimator,
     /// Camera centres in the rig frame, metres (see [`Odometry::centres`]).
     metric_centres: Vec<Vector3<f64>>,
     n_cams: usize,
@@ -172,37 +179,98 @@ pub struct Odometry {
     sigma_rad: [f64; MAX_CAMERAS],
     /// `estimator.ransac_threshold_px` per camera focal, radians.
     threshold_rad: [f64; MAX_CAMERAS],
-    kf: Keyframe,
-    next: Keyframe,
-    has_kf: bool,
-    /// A metric reference exists (the first pair after a start was made).
-    scale_known: bool,
-    /// Last measured speed, m/s (keyframe pair length / duration).
-    speed_m_s: Option<f64>,
-    last_pose: Isometry3<f64>,
-    last_cov: Matrix6<f64>,
-    failures: u32,
-    reset_counter: u32,
-    stats: OdometryStats,
-    // Scratch (reused every frame set).
+    rig: Rig,
+}
+
+/// Buffers of one frame set, sized at construction and reused (no
+/// allocation in the steady state). Correspondence `j` is `b_k[j] <->
+/// b_c[j]`, camera `cam_idx[j]`, keyframe feature `kf_ref[j]`, current
+/// feature `cur_ref[j]`; camera `k`'s are `cam_range[k]`.
+struct Scratch {
     b_k: Vec<Vector3<f64>>,
     b_c: Vec<Vector3<f64>>,
     cam_idx: Vec<u8>,
     kf_ref: Vec<u32>,
     cur_ref: Vec<u32>,
     cam_range: [(usize, usize); MAX_CAMERAS],
+    /// Inliers of the last motion.
     mask: Vec<bool>,
     values: Vec<f64>,
     obs: Vec<(f64, f64)>,
     xs: Vec<Vector3<f64>>,
     ys: Vec<Vector3<f64>>,
+    pose_obs: Vec<PoseObservation>,
+    /// The keyframe being built (swapped with the current one).
+    next: Keyframe,
+}
+
+impl Scratch {
+    fn new(n_cams: usize, per_cam: usize) -> Self {
+        let cap = per_cam * n_cams;
+        Self {
+            b_k: Vec::with_capacity(cap),
+            b_c: Vec::with_capacity(cap),
+            cam_idx: Vec::with_capacity(cap),
+            kf_ref: Vec::with_capacity(cap),
+            cur_ref: Vec::with_capacity(cap),
+            cam_range: [(0, 0); MAX_CAMERAS],
+            mask: Vec::with_capacity(cap),
+            values: Vec::with_capacity(cap),
+            obs: Vec::with_capacity(cap),
+            xs: Vec::with_capacity(cap),
+            ys: Vec::with_capacity(cap),
+            pose_obs: Vec::with_capacity(cap),
+            next: Keyframe::new(n_cams, per_cam),
+        }
+    }
+}
+
+/// Where the odometry stands (module doc, steps 3 and 6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum State {
+    /// No keyframe: the next frame set with enough features starts a
+    /// trajectory at the last pose.
+    Initialising,
+    /// A keyframe, the last motion estimated. `scale_known`: the first
+    /// keyframe pair after the start was made (a metric reference exists).
+    Tracking { scale_known: bool },
+    /// A keyframe, but the last `failures` frame sets' motions failed
+    /// (fewer than `odometry.max_failures`).
+    Lost { scale_known: bool, failures: u32 },
+}
+
+impl State {
+    fn has_keyframe(self) -> bool {
+        self != State::Initialising
+    }
+
+    fn scale_known(self) -> bool {
+        match self {
+            State::Initialising => false,
+            State::Tracking { scale_known } | State::Lost { scale_known, .. } => scale_known,
+        }
+    }
+}
+
+/// The estimation stage's state (see module doc).
+pub struct Odometry {
+    settings: Settings,
+    state: State,
+    estimator: RigMotionEstimator,
+    /// The current keyframe (valid unless [`State::Initialising`]).
+    kf: Keyframe,
+    /// Last measured speed, m/s (keyframe pair length / duration).
+    speed_m_s: Option<f64>,
+    last_pose: Isometry3<f64>,
+    last_cov: Matrix6<f64>,
+    reset_counter: u32,
+    stats: OdometryStats,
+    scratch: Scratch,
     /// Bundle adjustment (`[estimator.ba]`), when enabled.
     ba: Option<BaWindow>,
     /// Units per metre from the windows' offset scale; what is published
     /// is in metres (`metric_scale` module doc).
     metric: MetricScale,
-    rig: Rig,
-    pose_obs: Vec<PoseObservation>,
 }
 
 /// One inlier angle for the fallback covariance of a motion whose inliers
@@ -239,49 +307,36 @@ impl Odometry {
     pub fn new(opts: &PipelineOptions, rig: &Rig) -> Self {
         let n_cams = rig.cameras.len().min(MAX_CAMERAS);
         let per_cam = opts.tracker.max_features.max(1) as usize;
-        let cap = per_cam * n_cams;
         let per_camera = |px: f64| {
             let a = camera_angles_rad(px, rig);
             std::array::from_fn(|k| a.get(k).copied().unwrap_or(f64::INFINITY))
         };
         Self {
-            opts: opts.odometry.clone(),
-            initial_baseline_m: opts.estimator.initial_baseline_m,
-            min_inliers: opts.estimator.min_inliers as usize,
+            settings: Settings {
+                opts: opts.odometry.clone(),
+                initial_baseline_m: opts.estimator.initial_baseline_m,
+                min_inliers: opts.estimator.min_inliers as usize,
+                metric_centres: rig.centres_rig(),
+                n_cams,
+                sigma_rad: per_camera(opts.odometry.bearing_sigma_px),
+                threshold_rad: per_camera(opts.estimator.ransac_threshold_px),
+                rig: rig.clone(),
+            },
+            state: State::Initialising,
             estimator: RigMotionEstimator::new(&opts.estimator, rig),
-            metric_centres: rig.centres_rig(),
-            n_cams,
-            sigma_rad: per_camera(opts.odometry.bearing_sigma_px),
-            threshold_rad: per_camera(opts.estimator.ransac_threshold_px),
             kf: Keyframe::new(n_cams, per_cam),
-            next: Keyframe::new(n_cams, per_cam),
-            has_kf: false,
-            scale_known: false,
             speed_m_s: None,
             last_pose: Isometry3::identity(),
             last_cov: Matrix6::zeros(),
-            failures: 0,
             reset_counter: 0,
             stats: OdometryStats::default(),
-            b_k: Vec::with_capacity(cap),
-            b_c: Vec::with_capacity(cap),
-            cam_idx: Vec::with_capacity(cap),
-            kf_ref: Vec::with_capacity(cap),
-            cur_ref: Vec::with_capacity(cap),
-            cam_range: [(0, 0); MAX_CAMERAS],
-            mask: Vec::with_capacity(cap),
-            values: Vec::with_capacity(cap),
-            obs: Vec::with_capacity(cap),
-            xs: Vec::with_capacity(cap),
-            ys: Vec::with_capacity(cap),
+            scratch: Scratch::new(n_cams, per_cam),
             ba: opts
                 .estimator
                 .ba
                 .enabled
                 .then(|| BaWindow::new(&opts.estimator.ba, rig)),
             metric: MetricScale::new(MetricScaleOptions::default()),
-            rig: rig.clone(),
-            pose_obs: Vec::with_capacity(cap),
         }
     }
 
@@ -298,7 +353,7 @@ impl Odometry {
     /// Solves in place again (ends a BA thread's channels).
     pub fn disconnect_ba(&mut self) {
         if let Some(b) = self.ba.as_mut() {
-            b.disconnect(&self.rig);
+            b.disconnect(&self.settings.rig);
         }
     }
 
@@ -322,12 +377,10 @@ impl Odometry {
 
     /// Forgets everything: the next frame set starts a new world at identity.
     pub fn restart(&mut self) {
-        self.has_kf = false;
-        self.scale_known = false;
+        self.state = State::Initialising;
         self.speed_m_s = None;
         self.last_pose = Isometry3::identity();
         self.last_cov = Matrix6::zeros();
-        self.failures = 0;
         self.reset_counter = 0;
         self.stats = OdometryStats::default();
         if let Some(b) = self.ba.as_mut() {
@@ -347,7 +400,7 @@ impl Odometry {
     ) -> PoseEstimate {
         self.stats.frames += 1;
         self.poll_ba();
-        let mut pose = if !self.has_kf {
+        let mut pose = if !self.state.has_keyframe() {
             self.try_start(sequence, timestamp_ns, cams)
         } else {
             match self.track(sequence, timestamp_ns, cams) {
@@ -392,15 +445,15 @@ impl Odometry {
         timestamp_ns: u64,
         cams: &[CameraFeatures],
     ) -> PoseEstimate {
-        let total: usize = (0..self.n_cams)
+        let total: usize = (0..self.settings.n_cams)
             .filter_map(|k| self.camera(cams, k))
             .map(|c| c.features.len())
             .sum();
-        if total < self.opts.min_init_features as usize {
+        if total < self.settings.opts.min_init_features as usize {
             return self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0);
         }
         let (mut n, mut used) = (0usize, 0usize);
-        for k in 0..self.n_cams {
+        for k in 0..self.settings.n_cams {
             self.kf.cams[k].clear();
             let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) else {
                 continue;
@@ -433,9 +486,7 @@ impl Odometry {
                     .flat_map(|(k, c)| c.iter().map(move |f| (k, f.id, &f.bearing, None))),
             );
         }
-        self.has_kf = true;
-        self.scale_known = false;
-        self.failures = 0;
+        self.state = State::Tracking { scale_known: false };
         self.stats.keyframes += 1;
         self.pose_estimate(
             sequence,
@@ -447,15 +498,20 @@ impl Odometry {
     }
 
     fn fail(&mut self, sequence: u64, timestamp_ns: u64) -> PoseEstimate {
-        self.failures += 1;
+        let failures = match self.state {
+            State::Lost { failures, .. } => failures + 1,
+            _ => 1,
+        };
+        self.state = State::Lost {
+            scale_known: self.state.scale_known(),
+            failures,
+        };
         self.stats.failures += 1;
         self.last_cov = inflate(&self.last_cov, LOST_VAR_M2, LOST_VAR_RAD2);
-        if self.failures >= self.opts.max_failures {
+        if failures >= self.settings.opts.max_failures {
             // Re-initialise: the next frame set with features starts a new
             // trajectory at the last pose.
-            self.has_kf = false;
-            self.scale_known = false;
-            self.failures = 0;
+            self.state = State::Initialising;
             self.reset_counter += 1;
             self.stats.resets += 1;
             if let Some(b) = self.ba.as_mut() {
@@ -473,24 +529,24 @@ impl Odometry {
 
     /// Merge of the keyframe's and the frame set's id-sorted feature lists.
     fn build_correspondences(&mut self, cams: &[CameraFeatures]) {
-        self.b_k.clear();
-        self.b_c.clear();
-        self.cam_idx.clear();
-        self.kf_ref.clear();
-        self.cur_ref.clear();
-        for k in 0..self.n_cams {
-            let start = self.b_k.len();
+        self.scratch.b_k.clear();
+        self.scratch.b_c.clear();
+        self.scratch.cam_idx.clear();
+        self.scratch.kf_ref.clear();
+        self.scratch.cur_ref.clear();
+        for k in 0..self.settings.n_cams {
+            let start = self.scratch.b_k.len();
             if let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) {
                 let kf = &self.kf.cams[k];
                 let (mut i, mut j) = (0usize, 0usize);
                 while i < kf.len() && j < c.features.len() {
                     let (a, b) = (kf[i].id, c.features[j].id);
                     if a == b {
-                        self.b_k.push(kf[i].bearing);
-                        self.b_c.push(c.features[j].bearing_rig);
-                        self.cam_idx.push(k as u8);
-                        self.kf_ref.push(i as u32);
-                        self.cur_ref.push(j as u32);
+                        self.scratch.b_k.push(kf[i].bearing);
+                        self.scratch.b_c.push(c.features[j].bearing_rig);
+                        self.scratch.cam_idx.push(k as u8);
+                        self.scratch.kf_ref.push(i as u32);
+                        self.scratch.cur_ref.push(j as u32);
                         i += 1;
                         j += 1;
                     } else if a < b {
@@ -500,7 +556,7 @@ impl Odometry {
                     }
                 }
             }
-            self.cam_range[k] = (start, self.b_k.len());
+            self.scratch.cam_range[k] = (start, self.scratch.b_k.len());
         }
     }
 
@@ -511,43 +567,47 @@ impl Odometry {
         cams: &[CameraFeatures],
     ) -> Option<PoseEstimate> {
         self.build_correspondences(cams);
-        if self.b_k.len() < self.min_inliers.max(8) {
+        if self.scratch.b_k.len() < self.settings.min_inliers.max(8) {
             return None;
         }
         let m = self
             .estimator
-            .estimate(&self.b_k, &self.b_c, &self.cam_idx)
+            .estimate(&self.scratch.b_k, &self.scratch.b_c, &self.scratch.cam_idx)
             .ok()?;
-        if m.num_inliers < self.min_inliers
+        if m.num_inliers < self.settings.min_inliers
             || (!m.pure_rotation && !(m.pose.translation.norm() > 0.5))
         {
             return None;
         }
-        self.mask.clear();
-        self.mask.extend_from_slice(self.estimator.inliers());
-        if self.mask.len() != self.b_k.len() {
+        self.scratch.mask.clear();
+        self.scratch
+            .mask
+            .extend_from_slice(self.estimator.inliers());
+        if self.scratch.mask.len() != self.scratch.b_k.len() {
             return None;
         }
-        self.failures = 0;
+        let scale_known = self.state.scale_known();
+        self.state = State::Tracking { scale_known };
 
         // Per-camera support and median parallax over the inliers.
         let mut per_cam = [0usize; MAX_CAMERAS];
-        self.values.clear();
-        for j in 0..self.b_k.len() {
-            if self.mask[j] {
-                per_cam[usize::from(self.cam_idx[j])] += 1;
-                self.values.push(angle_between_deg(
-                    &(m.pose.rotation * self.b_k[j]),
-                    &self.b_c[j],
+        self.scratch.values.clear();
+        for j in 0..self.scratch.b_k.len() {
+            if self.scratch.mask[j] {
+                per_cam[usize::from(self.scratch.cam_idx[j])] += 1;
+                self.scratch.values.push(angle_between_deg(
+                    &(m.pose.rotation * self.scratch.b_k[j]),
+                    &self.scratch.b_c[j],
                 ));
             }
         }
         let cameras_used = per_cam.iter().filter(|&&n| n >= MIN_CAMERA_INLIERS).count();
-        let parallax_deg = if self.values.is_empty() {
+        let parallax_deg = if self.scratch.values.is_empty() {
             0.0
         } else {
-            let mid = self.values.len() / 2;
+            let mid = self.scratch.values.len() / 2;
             *self
+                .scratch
                 .values
                 .select_nth_unstable_by(mid, |a, b| a.total_cmp(b))
                 .1
@@ -555,13 +615,13 @@ impl Odometry {
         let dt_s = timestamp_ns.saturating_sub(self.kf.timestamp_ns) as f64 * 1e-9;
 
         let mut status = PoseStatus::OK;
-        if cameras_used < self.n_cams || m.num_inliers < 2 * self.min_inliers {
+        if cameras_used < self.settings.n_cams || m.num_inliers < 2 * self.settings.min_inliers {
             status.insert(PoseStatus::DEGRADED);
         }
         let mut sc = self.frame_scale(&m, parallax_deg, dt_s);
 
-        let o = &self.opts;
-        let first_pair = !self.scale_known;
+        let o = &self.settings.opts;
+        let first_pair = !scale_known;
         let kf_parallax = if first_pair {
             o.first_keyframe_parallax_deg
         } else {
@@ -581,13 +641,13 @@ impl Odometry {
                 sc = ScaleChoice {
                     scale: match self.speed_m_s {
                         Some(v) if dt_s > 0.0 => v * dt_s,
-                        _ => self.initial_baseline_m,
+                        _ => self.settings.initial_baseline_m,
                     },
                     var: 0.0,
                     observed: false,
                     fallback: false,
                 };
-            } else if self.opts.scale_method == ScaleMethod::Ratio && sc.observed {
+            } else if self.settings.opts.scale_method == ScaleMethod::Ratio && sc.observed {
                 if let Some(s) = self.ratio_scale(&m.pose, sc.scale) {
                     sc.scale = s;
                 }
@@ -613,7 +673,7 @@ impl Odometry {
             }
         }
         let pose_c = integrate(&self.kf.t_world_rig, &rel, scale);
-        let threshold_rad = inlier_threshold_rad(&per_cam, &self.threshold_rad);
+        let threshold_rad = inlier_threshold_rad(&per_cam, &self.settings.threshold_rad);
         let mut cov_rel = relative_covariance(&m.information, m.num_inliers, threshold_rad);
         for i in 0..3 {
             cov_rel[(i, i)] += MODEL_ROT_SIGMA_RAD * MODEL_ROT_SIGMA_RAD;
@@ -636,7 +696,7 @@ impl Odometry {
         if promote {
             self.make_keyframe(cams, &rel, scale, m.pure_rotation, timestamp_ns);
             if first_pair {
-                self.scale_known = true;
+                self.state = State::Tracking { scale_known: true };
             }
             if !m.pure_rotation && !sc.fallback && dt_s > 0.0 {
                 self.speed_m_s = Some(scale / dt_s);
@@ -655,12 +715,13 @@ impl Odometry {
                 fallback: false,
             };
         }
-        if !self.scale_known {
+        if !self.state.scale_known() {
             let scale = match self.speed_m_s {
                 Some(v) if dt_s > 0.0 => v * dt_s,
                 _ => {
-                    self.initial_baseline_m
-                        * (parallax_deg / self.opts.first_keyframe_parallax_deg).clamp(0.0, 1.5)
+                    self.settings.initial_baseline_m
+                        * (parallax_deg / self.settings.opts.first_keyframe_parallax_deg)
+                            .clamp(0.0, 1.5)
                 }
             };
             return ScaleChoice {
@@ -685,8 +746,8 @@ impl Odometry {
         let scale = match self.speed_m_s {
             Some(v) if dt_s > 0.0 => v * dt_s,
             _ => {
-                self.initial_baseline_m
-                    * (parallax_deg / self.opts.keyframe_parallax_deg).clamp(0.0, 1.5)
+                self.settings.initial_baseline_m
+                    * (parallax_deg / self.settings.opts.keyframe_parallax_deg).clamp(0.0, 1.5)
             }
         };
         ScaleChoice {
@@ -700,20 +761,25 @@ impl Odometry {
     /// Robust resection scale `(s, var_s)` of `pose` from the keyframe's points.
     fn resect(&mut self, pose: &RelPose) -> Option<(f64, f64)> {
         let centres = self.centres();
-        self.obs.clear();
-        for (j, k, f) in inliers_with_points(&self.mask, &self.cam_idx, &self.kf_ref, &self.kf) {
+        self.scratch.obs.clear();
+        for (j, k, f) in inliers_with_points(
+            &self.scratch.mask,
+            &self.scratch.cam_idx,
+            &self.scratch.kf_ref,
+            &self.kf,
+        ) {
             if let Some(o) = scale_observation(
                 pose,
                 &centres[k],
                 &f.point,
                 f.var,
-                &self.b_c[j],
-                self.sigma_rad[k],
+                &self.scratch.b_c[j],
+                self.settings.sigma_rad[k],
             ) {
-                self.obs.push(o);
+                self.scratch.obs.push(o);
             }
         }
-        let r = robust_weighted_mean(&mut self.obs, &mut self.values)?;
+        let r = robust_weighted_mean(&mut self.scratch.obs, &mut self.scratch.values)?;
         Some((r.value, r.sigma * r.sigma))
     }
 
@@ -721,18 +787,18 @@ impl Odometry {
     /// triangulated from (K -> c), iterated from `s0` (module doc, step 5).
     fn ratio_scale(&mut self, pose: &RelPose, s0: f64) -> Option<f64> {
         let centres = self.centres();
-        let min_angle = self.opts.min_triangulation_deg.to_radians();
+        let min_angle = self.settings.opts.min_triangulation_deg.to_radians();
         let r_k_c = pose.rotation.inverse();
         let mut s = s0;
         for _ in 0..4 {
-            self.xs.clear();
-            self.ys.clear();
-            for j in 0..self.b_k.len() {
-                if !self.mask[j] {
+            self.scratch.xs.clear();
+            self.scratch.ys.clear();
+            for j in 0..self.scratch.b_k.len() {
+                if !self.scratch.mask[j] {
                     continue;
                 }
-                let k = usize::from(self.cam_idx[j]);
-                let f = &self.kf.cams[k][self.kf_ref[j] as usize];
+                let k = usize::from(self.scratch.cam_idx[j]);
+                let f = &self.kf.cams[k][self.scratch.kf_ref[j] as usize];
                 if !f.var.is_finite() {
                     continue;
                 }
@@ -740,19 +806,19 @@ impl Odometry {
                     pose,
                     s,
                     &centres[k],
-                    &self.b_k[j],
-                    &self.b_c[j],
-                    self.sigma_rad[k],
+                    &self.scratch.b_k[j],
+                    &self.scratch.b_c[j],
+                    self.settings.sigma_rad[k],
                 ) else {
                     continue;
                 };
                 if t.angle_rad < min_angle {
                     continue;
                 }
-                self.xs.push(f.point);
-                self.ys.push(r_k_c * (t.x_c - pose.translation * s));
+                self.scratch.xs.push(f.point);
+                self.scratch.ys.push(r_k_c * (t.x_c - pose.translation * s));
             }
-            let r = scale_ratio(&self.xs, &self.ys, &mut self.values)
+            let r = scale_ratio(&self.scratch.xs, &self.scratch.ys, &mut self.scratch.values)
                 .ok()?
                 .scale;
             s *= r;
@@ -777,22 +843,22 @@ impl Odometry {
         pure_rotation: bool,
         timestamp_ns: u64,
     ) {
-        let min_angle = self.opts.min_triangulation_deg.to_radians();
+        let min_angle = self.settings.opts.min_triangulation_deg.to_radians();
         let centres = self.centres();
         let t_m = pose.translation * scale;
         let (mut n, mut n_pts) = (0usize, 0usize);
-        for k in 0..self.n_cams {
-            self.next.cams[k].clear();
+        for k in 0..self.settings.n_cams {
+            self.scratch.next.cams[k].clear();
             let Some(c) = cams.get(k).filter(|c| c.ok && c.camera == k) else {
                 continue;
             };
             let centre = centres[k];
-            let (mut j, end) = self.cam_range[k];
+            let (mut j, end) = self.scratch.cam_range[k];
             for (i, f) in c.features.iter().enumerate() {
                 let mut point = None;
-                if j < end && self.cur_ref[j] as usize == i {
-                    if self.mask[j] {
-                        let old = &self.kf.cams[k][self.kf_ref[j] as usize];
+                if j < end && self.scratch.cur_ref[j] as usize == i {
+                    if self.scratch.mask[j] {
+                        let old = &self.kf.cams[k][self.scratch.kf_ref[j] as usize];
                         let carried = old.var.is_finite().then(|| {
                             let x_c = pose.rotation * old.point + t_m;
                             let d_k = (old.point - centre).norm().max(1e-9);
@@ -808,9 +874,9 @@ impl Odometry {
                                 pose,
                                 scale,
                                 &centre,
-                                &self.b_k[j],
-                                &self.b_c[j],
-                                self.sigma_rad[k],
+                                &self.scratch.b_k[j],
+                                &self.scratch.b_c[j],
+                                self.settings.sigma_rad[k],
                             )
                             .filter(|t| t.angle_rad >= min_angle)
                         };
@@ -829,7 +895,7 @@ impl Odometry {
                 }
                 let (p, var) = point.unwrap_or((Vector3::zeros(), f64::INFINITY));
                 n_pts += usize::from(var.is_finite());
-                self.next.cams[k].push(KfFeature {
+                self.scratch.next.cams[k].push(KfFeature {
                     id: f.id,
                     bearing: f.bearing_rig,
                     point: p,
@@ -838,12 +904,12 @@ impl Odometry {
             }
             n += c.features.len();
         }
-        self.next.timestamp_ns = timestamp_ns;
-        self.next.t_world_rig = self.last_pose;
-        self.next.cov = self.last_cov;
-        self.next.num_features = n;
-        self.next.num_points = n_pts;
-        std::mem::swap(&mut self.kf, &mut self.next);
+        self.scratch.next.timestamp_ns = timestamp_ns;
+        self.scratch.next.t_world_rig = self.last_pose;
+        self.scratch.next.cov = self.last_cov;
+        self.scratch.next.num_features = n;
+        self.scratch.next.num_points = n_pts;
+        std::mem::swap(&mut self.kf, &mut self.scratch.next);
         self.stats.keyframes += 1;
         self.kf.ba_id = 0;
         if let Some(b) = self.ba.as_mut() {
@@ -869,12 +935,20 @@ impl Odometry {
             return None;
         }
         let cams = ba.cameras();
-        self.pose_obs.clear();
-        for (j, k, f) in inliers_with_points(&self.mask, &self.cam_idx, &self.kf_ref, &self.kf) {
-            let Some(px) = cams.get(k).and_then(|c| c.pixel_of_bearing(&self.b_c[j])) else {
+        self.scratch.pose_obs.clear();
+        for (j, k, f) in inliers_with_points(
+            &self.scratch.mask,
+            &self.scratch.cam_idx,
+            &self.scratch.kf_ref,
+            &self.kf,
+        ) {
+            let Some(px) = cams
+                .get(k)
+                .and_then(|c| c.pixel_of_bearing(&self.scratch.b_c[j]))
+            else {
                 continue;
             };
-            self.pose_obs.push(PoseObservation {
+            self.scratch.pose_obs.push(PoseObservation {
                 camera: k as u8,
                 point: f.point,
                 pixel: px,
@@ -884,7 +958,7 @@ impl Odometry {
             Translation3::from(pose.translation * scale),
             UnitQuaternion::from_rotation_matrix(&pose.rotation),
         );
-        let r = refine_pose(cams, &t0, &self.pose_obs, &ba.config().options())?;
+        let r = refine_pose(cams, &t0, &self.scratch.pose_obs, &ba.config().options())?;
         let t = r.t_rig_ref.translation.vector;
         let s = t.norm();
         if !(s > 1e-6) || !((t - t0.translation.vector).norm() <= MAX_REFINE_SHIFT * scale + 0.02) {
@@ -941,7 +1015,7 @@ impl Odometry {
                 "offset scale window"
             );
         }
-        if !self.has_kf {
+        if !self.state.has_keyframe() {
             return;
         }
         let Some(t_world_kf) = c.keyframe_pose(self.kf.ba_id, &self.kf.t_world_rig) else {
@@ -967,7 +1041,8 @@ impl Odometry {
     fn centres(&self) -> [Vector3<f64>; MAX_CAMERAS] {
         let s = self.ba.as_ref().map_or(1.0, |b| b.offset_scale());
         std::array::from_fn(|k| {
-            self.metric_centres
+            self.settings
+                .metric_centres
                 .get(k)
                 .map_or(Vector3::zeros(), |c| c * s)
         })
@@ -1151,6 +1226,52 @@ mod tests {
             let (ts, _) = scene.frame(n, &mut cams);
             let p = odo.process(n as u64, ts, &cams);
             assert!(p.status.contains(PoseStatus::OK), "{n}: {:?}", p.status);
+        }
+    }
+
+    #[test]
+    fn the_state_goes_lost_then_initialising_then_tracking() {
+        let rig = Rig::builtin_uav();
+        let mut opts = PipelineOptions::default();
+        opts.odometry.max_failures = 3;
+        let mut scene = PointFeatureScene::straight(&rig, 0.3, 9);
+        let mut odo = Odometry::new(&opts, &rig);
+        assert_eq!(odo.state, State::Initialising);
+        let mut cams = scene.new_buffers();
+        for n in 0..20 {
+            let (ts, _) = scene.frame(n, &mut cams);
+            odo.process(n as u64, ts, &cams);
+            assert!(matches!(odo.state, State::Tracking { .. }), "{n}");
+        }
+        let scale_known = odo.state.scale_known();
+        for c in cams.iter_mut() {
+            c.features.clear();
+        }
+        for (n, failures) in [(20, 1), (21, 2)] {
+            odo.process(n, n * 33_333_333, &cams);
+            assert_eq!(
+                odo.state,
+                State::Lost {
+                    scale_known,
+                    failures
+                }
+            );
+        }
+        // The third failure in a row (max_failures) drops the keyframe;
+        // without features nothing starts and nothing counts as a failure.
+        odo.process(22, 22 * 33_333_333, &cams);
+        assert_eq!(odo.state, State::Initialising);
+        odo.process(23, 23 * 33_333_333, &cams);
+        assert_eq!(odo.state, State::Initialising);
+        assert_eq!(odo.stats().failures, 3);
+        assert_eq!(odo.stats().resets, 1);
+        let (ts, _) = scene.frame(40, &mut cams);
+        odo.process(40, ts, &cams);
+        assert_eq!(odo.state, State::Tracking { scale_known: false });
+        for n in 41..60 {
+            let (ts, _) = scene.frame(n, &mut cams);
+            odo.process(n as u64, ts, &cams);
+            assert!(matches!(odo.state, State::Tracking { .. }), "{n}");
         }
     }
 

@@ -47,27 +47,26 @@
 //! A late stage (over its budget, or displacing work) is also logged: one
 //! `tracing` warning per stage and second at most, with the stage's totals.
 
-use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
+use crossbeam_channel::{bounded, Receiver, Sender};
 use nalgebra::Isometry3;
 use serde_json::{json, Value};
 
-use super::bundle::{BaJob, BaStats, BaWorker};
+use super::bundle::{BaConfig, BaJob, BaStats, BaWorker};
 use super::eval::{ate, ate_se3, path_length, rpe_rot_deg_per_m, scale_error_percent};
-use super::frontend::{CameraFeatures, CameraFrontend};
+use super::frontend::CameraFrontend;
 use super::metric_scale::MetricStats;
 use super::odometry::{Odometry, OdometryStats};
 use super::options::PipelineOptions;
-use super::{
-    FrameSource, PipelineError, PoseEstimate, PoseSink, PoseStatus, SinkError, SourceError,
-    MAX_CAMERAS,
-};
+use super::{FrameSource, PipelineError, PoseEstimate, PoseSink, PoseStatus, MAX_CAMERAS};
 use crate::config::{Config, Rig};
-use crate::track::GrayImage;
+
+#[path = "stages.rs"]
+mod stages;
+use stages::{channels, Budgets, EstimationStage, PublishStage, SourceStage, TrackingStage};
 
 /// How the pipeline treats time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -345,45 +344,6 @@ pub struct Pipeline {
     counters: Arc<Counters>,
 }
 
-/// Driver -> estimation: a frame set entered, or a camera's result.
-enum ToEstimator {
-    Announce {
-        slot: u64,
-        sequence: u64,
-        timestamp_ns: u64,
-        ingest: Instant,
-    },
-    Tracked {
-        slot: u64,
-        features: CameraFeatures,
-        /// Time the worker spent on the image.
-        busy: Duration,
-    },
-}
-
-struct CamJob {
-    slot: u64,
-    image: GrayImage,
-}
-
-struct ToSink {
-    pose: PoseEstimate,
-    ingest: Instant,
-    /// Slowest camera's tracking plus the estimation, for offline latency.
-    busy: Duration,
-}
-
-struct Pending {
-    slot: u64,
-    sequence: u64,
-    timestamp_ns: u64,
-    ingest: Instant,
-    /// Some camera reported this frame set (realtime may displace all).
-    tracked: bool,
-    max_track: Duration,
-    cams: Vec<CameraFeatures>,
-}
-
 #[derive(Default)]
 struct Counters {
     dropped_tracking: AtomicU64,
@@ -485,20 +445,6 @@ impl Counters {
     }
 }
 
-/// What the sink thread hands back.
-struct SinkOutcome {
-    published: u64,
-    latencies_ms: Vec<f64>,
-    estimated: Vec<TimedPose>,
-    error: Option<(usize, SinkError)>,
-    resets: u32,
-    /// Poses published with the SCALE_UNOBSERVED or DEGRADED bit.
-    flagged: u64,
-}
-
-/// Most latency samples kept (a ring beyond that).
-const MAX_LATENCY_SAMPLES: usize = 1 << 16;
-
 impl Pipeline {
     /// A flag that stops a running pipeline (from a signal handler thread).
     pub fn stop_handle(&self) -> Arc<AtomicBool> {
@@ -521,7 +467,8 @@ impl Pipeline {
         LiveCounters(Arc::clone(&self.counters))
     }
 
-    /// Runs until the source ends, fails, or the stop flag is set.
+    /// Runs until the source ends, fails, or the stop flag is set: one
+    /// thread per stage (`stages`), the driver on this one.
     pub fn run<S: FrameSource>(
         &mut self,
         mut source: S,
@@ -533,20 +480,15 @@ impl Pipeline {
             f.reset();
         }
         let n_cams = self.frontends.len();
-        let mode = self.b.mode;
-        let realtime = mode == Mode::Realtime;
-        let depth = if realtime {
-            1
-        } else {
-            self.b.opts.threads.queue_depth as usize
-        };
+        let realtime = self.b.mode == Mode::Realtime;
         let t = &self.b.opts.threads;
+        let depth = if realtime { 1 } else { t.queue_depth as usize };
         let ms = |v: f64| Duration::try_from_secs_f64(v * 1e-3).unwrap_or(Duration::MAX);
-        let budgets = (
-            ms(t.tracking_budget_ms),
-            ms(t.estimation_budget_ms),
-            ms(t.publish_budget_ms),
-        );
+        let budgets = Budgets {
+            tracking: ms(t.tracking_budget_ms),
+            estimation: ms(t.estimation_budget_ms),
+            publish: ms(t.publish_budget_ms),
+        };
         let max_features = self
             .frontends
             .iter()
@@ -555,220 +497,84 @@ impl Pipeline {
             .unwrap_or(0);
         let counters: &Counters = &self.counters;
         counters.reset();
-        let record = self.b.record;
-        let clock_ns = self.b.clock_ns;
         let hook = self.b.hook.as_deref();
-        let pose_hook = self.b.pose_hook.as_deref_mut();
-        let stop = &*self.stop;
-        let pace = self.b.pace;
-
-        // Channels.
-        let mut job_tx: Vec<Sender<CamJob>> = Vec::with_capacity(n_cams);
-        let mut job_rx: Vec<Receiver<CamJob>> = Vec::with_capacity(n_cams);
-        let mut pool_tx: Vec<Sender<CameraFeatures>> = Vec::with_capacity(n_cams);
-        let mut pool_rx: Vec<Receiver<CameraFeatures>> = Vec::with_capacity(n_cams);
-        for k in 0..n_cams {
-            let (tx, rx) = bounded(depth);
-            job_tx.push(tx);
-            job_rx.push(rx);
-            let (ptx, prx) = bounded(2 * depth + 8);
-            for _ in 0..depth + 3 {
-                let _ = ptx.try_send(CameraFeatures::with_capacity(k, max_features));
+        let on_start = |stage: Stage| {
+            if let Some(h) = hook {
+                h(stage);
             }
-            pool_tx.push(ptx);
-            pool_rx.push(prx);
-        }
-        let (est_tx, est_rx) = bounded::<ToEstimator>((n_cams + 1) * (depth + 2) * 2);
-        let (sink_tx, sink_rx) = bounded::<ToSink>(if realtime { 1 } else { depth * 2 });
-        let (recycle_tx, recycle_rx) = bounded::<(usize, GrayImage)>(n_cams * (depth + 3));
+        };
+        let stop = &*self.stop;
+        let (driver, workers, estimation_ends, sink_rx) =
+            channels(n_cams, depth, realtime, max_features);
+        let mut source_stage = SourceStage::new(
+            realtime,
+            self.b.pace,
+            self.b.record,
+            budgets.tracking,
+            counters,
+        );
+        let publish = PublishStage::new(
+            realtime,
+            self.b.record,
+            self.b.clock_ns,
+            budgets.publish,
+            counters,
+            stop,
+            self.b.pose_hook.as_deref_mut(),
+        );
+        let ba_worker = connect_ba(
+            &self.b.opts.estimator.ba,
+            &self.b.rig,
+            &mut self.odometry,
+            realtime,
+        );
+        let mut estimation = EstimationStage::new(
+            &mut self.odometry,
+            n_cams,
+            realtime,
+            budgets,
+            counters,
+            stop,
+        );
+        let frontends = &mut self.frontends;
 
         let start = Instant::now();
-        let mut frames = 0u64;
-        let mut source_error: Option<SourceError> = None;
-        let mut ground_truth: Vec<TimedPose> = Vec::new();
-
-        // Bundle adjustment on its own thread: one job in flight, one result
-        // waiting (`bundle` module doc); never blocks the estimation stage in
-        // realtime mode, waits for the job in flight offline (reproducible).
-        let (ba_job_tx, ba_job_rx) = bounded::<BaJob>(1);
-        let (ba_res_tx, ba_res_rx) = bounded::<BaJob>(1);
-        let mut ba_worker = self
-            .b
-            .opts
-            .estimator
-            .ba
-            .enabled
-            .then(|| BaWorker::new(&self.b.opts.estimator.ba, &self.b.rig));
-        if let Some(w) = self.odometry.bundle_adjustment() {
-            if ba_worker.is_some() {
-                w.connect(ba_job_tx, ba_res_rx, !realtime);
-            }
-        }
-        let odometry = &mut self.odometry;
-        let frontends = &mut self.frontends;
         let outcome = std::thread::scope(|scope| {
-            if let Some(worker) = ba_worker.as_mut() {
+            if let Some((mut worker, jobs, results)) = ba_worker {
                 scope.spawn(move || {
-                    if let Some(h) = hook {
-                        h(Stage::BundleAdjustment);
-                    }
-                    worker.run(&ba_job_rx, &ba_res_tx);
+                    on_start(Stage::BundleAdjustment);
+                    worker.run(&jobs, &results);
                 });
-            } else {
-                drop((ba_job_rx, ba_res_tx));
             }
-            // Tracking workers.
-            let mut workers = Vec::with_capacity(n_cams);
-            for (k, fe) in frontends.iter_mut().enumerate() {
-                let rx = job_rx[k].clone();
-                let pool = pool_rx[k].clone();
-                let tx = est_tx.clone();
-                let recycle = recycle_tx.clone();
-                workers.push(scope.spawn(move || {
-                    if let Some(h) = hook {
-                        h(Stage::Tracking(k));
-                    }
-                    while let Ok(job) = rx.recv() {
-                        let started = Instant::now();
-                        let mut features = pool
-                            .try_recv()
-                            .unwrap_or_else(|_| CameraFeatures::with_capacity(k, max_features));
-                        fe.process(job.image.view(), &mut features);
-                        let busy = started.elapsed();
-                        if busy > budgets.0 {
-                            counters.over_tracking.fetch_add(1, Ordering::Relaxed);
-                            counters.warn_late(Late::Tracking, Some(busy), budgets.0);
-                        }
-                        let _ = recycle.try_send((k, job.image));
-                        let msg = ToEstimator::Tracked {
-                            slot: job.slot,
-                            features,
-                            busy,
-                        };
-                        if tx.send(msg).is_err() {
-                            break;
-                        }
-                    }
-                }));
-            }
-            drop(recycle_tx);
-
-            // Estimation.
-            let est_rx_e = est_rx;
-            let pool_tx_e = pool_tx;
-            let sink_tx_e = sink_tx;
-            let sink_rx_drop = sink_rx.clone();
-            let counters_e = counters;
+            let workers: Vec<_> = frontends
+                .iter_mut()
+                .zip(workers)
+                .enumerate()
+                .map(|(k, (frontend, ends))| {
+                    let mut stage = TrackingStage {
+                        k,
+                        frontend,
+                        max_features,
+                        budget: budgets.tracking,
+                        counters,
+                    };
+                    scope.spawn(move || {
+                        on_start(Stage::Tracking(k));
+                        stage.run(ends);
+                    })
+                })
+                .collect();
             let estimation = scope.spawn(move || {
-                if let Some(h) = hook {
-                    h(Stage::Estimation);
-                }
-                estimation_loop(
-                    odometry,
-                    n_cams,
-                    realtime,
-                    budgets,
-                    &est_rx_e,
-                    &pool_tx_e,
-                    &sink_tx_e,
-                    &sink_rx_drop,
-                    counters_e,
-                    stop,
-                );
-                // Closes the BA thread's channels: it ends.
-                odometry.disconnect_ba();
+                on_start(Stage::Estimation);
+                estimation.run(estimation_ends);
             });
-
-            // Sink.
-            let counters_s = counters;
-            let sink_rx_s = sink_rx;
             let sink = scope.spawn(move || {
-                if let Some(h) = hook {
-                    h(Stage::Publish);
-                }
-                sink_loop(
-                    sinks, &sink_rx_s, realtime, record, clock_ns, budgets.2, counters_s, stop,
-                    pose_hook,
-                )
+                on_start(Stage::Publish);
+                publish.run(sinks, &sink_rx)
             });
 
-            // Driver (this thread).
-            let mut slot = 0u64;
-            let mut first: Option<(u64, Instant)> = None;
-            let mut gt0: Option<Isometry3<f64>> = None;
-            while !stop.load(Ordering::Relaxed) {
-                while let Ok((k, img)) = recycle_rx.try_recv() {
-                    source.recycle(k, img);
-                }
-                let fs = match source.next_frame_set() {
-                    None => break,
-                    Some(Err(e)) => {
-                        source_error = Some(e);
-                        break;
-                    }
-                    Some(Ok(fs)) => fs,
-                };
-                frames += 1;
-                if pace {
-                    let (ts0, t0) = *first.get_or_insert((fs.timestamp_ns, Instant::now()));
-                    let due = t0 + Duration::from_nanos(fs.timestamp_ns.saturating_sub(ts0));
-                    let now = Instant::now();
-                    if due > now {
-                        std::thread::sleep(due - now);
-                    }
-                }
-                if record {
-                    if let Some(g) = fs.ground_truth {
-                        let g0 = *gt0.get_or_insert(g);
-                        ground_truth.push(TimedPose {
-                            sequence: fs.sequence,
-                            timestamp_ns: fs.timestamp_ns,
-                            t_world_rig: g0.inverse() * g,
-                            status: PoseStatus::OK,
-                        });
-                    }
-                }
-                let ingest = Instant::now();
-                let announce = ToEstimator::Announce {
-                    slot,
-                    sequence: fs.sequence,
-                    timestamp_ns: fs.timestamp_ns,
-                    ingest,
-                };
-                if est_tx.send(announce).is_err() {
-                    break;
-                }
-                let mut images = fs.images.into_iter();
-                for k in 0..n_cams {
-                    let image = images.next().unwrap_or_else(|| GrayImage::new(0, 0));
-                    let job = CamJob { slot, image };
-                    if realtime {
-                        match job_tx[k].try_send(job) {
-                            Ok(()) => {}
-                            Err(TrySendError::Full(job)) => {
-                                // Displace the waiting (oldest) image.
-                                if let Ok(old) = job_rx[k].try_recv() {
-                                    counters.dropped_tracking.fetch_add(1, Ordering::Relaxed);
-                                    counters.warn_late(Late::Tracking, None, budgets.0);
-                                    source.recycle(k, old.image);
-                                }
-                                if let Err(e) = job_tx[k].try_send(job) {
-                                    counters.dropped_tracking.fetch_add(1, Ordering::Relaxed);
-                                    source.recycle(k, e.into_inner().image);
-                                }
-                            }
-                            Err(TrySendError::Disconnected(_)) => {}
-                        }
-                    } else if job_tx[k].send(job).is_err() {
-                        break;
-                    }
-                }
-                // Extra images (more than the rig's cameras) are ignored.
-                slot += 1;
-            }
-            drop(job_tx);
-            drop(est_tx);
-            drop(job_rx);
+            while !stop.load(Ordering::Relaxed) && source_stage.step(&mut source, &driver) {}
+            let recycle_rx = driver.close();
             let mut panicked = None;
             for w in workers {
                 if w.join().is_err() {
@@ -790,7 +596,8 @@ impl Pipeline {
         });
         let wall_s = start.elapsed().as_secs_f64();
         let outcome = outcome?;
-        if let Some(source) = source_error {
+        let frames = source_stage.frames;
+        if let Some(source) = source_stage.error {
             return Err(PipelineError::Source {
                 after_frames: frames,
                 source,
@@ -824,12 +631,32 @@ impl Pipeline {
             units_per_m: self.odometry.metric().units_per_m(),
             scale_sigma: self.odometry.metric().sigma_rel(),
             estimated: outcome.estimated,
-            ground_truth,
+            ground_truth: source_stage.ground_truth,
             ..ReplayReport::default()
         };
         report.evaluate();
         Ok(report)
     }
+}
+
+/// Bundle adjustment on its own thread: one job in flight, one result
+/// waiting (`bundle` module doc); it never blocks the estimation stage in
+/// realtime mode and waits for the job in flight offline (reproducible).
+/// The solver and its ends, when enabled.
+fn connect_ba(
+    cfg: &BaConfig,
+    rig: &Rig,
+    odometry: &mut Odometry,
+    realtime: bool,
+) -> Option<(BaWorker, Receiver<BaJob>, Sender<BaJob>)> {
+    if !cfg.enabled {
+        return None;
+    }
+    let window = odometry.bundle_adjustment()?;
+    let (job_tx, job_rx) = bounded::<BaJob>(1);
+    let (res_tx, res_rx) = bounded::<BaJob>(1);
+    window.connect(job_tx, res_rx, !realtime);
+    Some((BaWorker::new(cfg, rig), job_rx, res_tx))
 }
 
 /// p50, p99 and max of samples (nearest-rank).
@@ -844,247 +671,6 @@ fn percentiles(mut v: Vec<f64>) -> LatencyMs {
         p99: at(0.99),
         max: v[v.len() - 1],
     }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn estimation_loop(
-    odometry: &mut Odometry,
-    n_cams: usize,
-    realtime: bool,
-    budgets: (Duration, Duration, Duration),
-    rx: &Receiver<ToEstimator>,
-    pool_tx: &[Sender<CameraFeatures>],
-    sink_tx: &Sender<ToSink>,
-    sink_rx: &Receiver<ToSink>,
-    counters: &Counters,
-    stop: &AtomicBool,
-) {
-    let mut pending: VecDeque<Pending> = VecDeque::with_capacity(32);
-    let mut free: Vec<Pending> = Vec::with_capacity(32);
-    let mut last_slot: [Option<u64>; MAX_CAMERAS] = [None; MAX_CAMERAS];
-    let mut disconnected = false;
-    let give_back = |p: &mut Pending| {
-        for (k, c) in p.cams.iter_mut().enumerate() {
-            if c.features.capacity() > 0 {
-                let _ = pool_tx[k].try_send(std::mem::take(c));
-            }
-            c.clear();
-            c.camera = k;
-        }
-    };
-    loop {
-        // Block for one message, then take whatever else is waiting.
-        let mut first = if disconnected { None } else { Some(rx.recv()) };
-        loop {
-            let msg = match first.take() {
-                Some(Ok(m)) => m,
-                Some(Err(_)) => {
-                    disconnected = true;
-                    break;
-                }
-                None => match rx.try_recv() {
-                    Ok(m) => m,
-                    Err(crossbeam_channel::TryRecvError::Empty) => break,
-                    Err(crossbeam_channel::TryRecvError::Disconnected) => {
-                        disconnected = true;
-                        break;
-                    }
-                },
-            };
-            match msg {
-                ToEstimator::Announce {
-                    slot,
-                    sequence,
-                    timestamp_ns,
-                    ingest,
-                } => {
-                    let mut p = free.pop().unwrap_or_else(|| Pending {
-                        slot,
-                        sequence,
-                        timestamp_ns,
-                        ingest,
-                        tracked: false,
-                        max_track: Duration::ZERO,
-                        cams: (0..n_cams)
-                            .map(|k| CameraFeatures::with_capacity(k, 0))
-                            .collect(),
-                    });
-                    p.slot = slot;
-                    p.sequence = sequence;
-                    p.timestamp_ns = timestamp_ns;
-                    p.ingest = ingest;
-                    p.tracked = false;
-                    p.max_track = Duration::ZERO;
-                    pending.push_back(p);
-                }
-                ToEstimator::Tracked {
-                    slot,
-                    mut features,
-                    busy,
-                } => {
-                    let k = features.camera.min(n_cams - 1);
-                    last_slot[k] = Some(slot);
-                    if let Some(p) = pending.iter_mut().rev().find(|p| p.slot == slot) {
-                        std::mem::swap(&mut p.cams[k], &mut features);
-                        p.tracked = true;
-                        p.max_track = p.max_track.max(busy);
-                    }
-                    if features.features.capacity() > 0 {
-                        let _ = pool_tx[k].try_send(features);
-                    }
-                }
-            }
-        }
-        // Frame sets every worker is done with (or has passed).
-        let complete = |p: &Pending| {
-            disconnected || (0..n_cams).all(|k| last_slot[k].is_some_and(|s| s >= p.slot))
-        };
-        let ready = pending.iter().take_while(|p| complete(p)).count();
-        // Realtime: only the newest complete frame set that some camera
-        // tracked (one whose every image was displaced is no frame set).
-        let newest = if realtime {
-            pending.iter().take(ready).rposition(|p| p.tracked)
-        } else {
-            None
-        };
-        for i in 0..ready {
-            let Some(mut p) = pending.pop_front() else {
-                break;
-            };
-            let skip = realtime && newest != Some(i);
-            if skip || stop.load(Ordering::Relaxed) {
-                if skip && p.tracked {
-                    counters.dropped_estimation.fetch_add(1, Ordering::Relaxed);
-                    counters.warn_late(Late::Estimation, None, budgets.1);
-                }
-                give_back(&mut p);
-                free.push(p);
-                continue;
-            }
-            let t0 = Instant::now();
-            let pose = odometry.process(p.sequence, p.timestamp_ns, &p.cams);
-            let busy = t0.elapsed();
-            if busy > budgets.1 {
-                counters.over_estimation.fetch_add(1, Ordering::Relaxed);
-                counters.warn_late(Late::Estimation, Some(busy), budgets.1);
-            }
-            let msg = ToSink {
-                pose,
-                ingest: p.ingest,
-                busy: p.max_track + busy,
-            };
-            give_back(&mut p);
-            free.push(p);
-            let sent = if realtime {
-                match sink_tx.try_send(msg) {
-                    Ok(()) => true,
-                    Err(TrySendError::Full(msg)) => {
-                        if sink_rx.try_recv().is_ok() {
-                            counters.dropped_publish.fetch_add(1, Ordering::Relaxed);
-                            counters.warn_late(Late::Publish, None, budgets.2);
-                        }
-                        sink_tx.send(msg).is_ok()
-                    }
-                    Err(TrySendError::Disconnected(_)) => false,
-                }
-            } else {
-                sink_tx.send(msg).is_ok()
-            };
-            if !sent {
-                stop.store(true, Ordering::Relaxed);
-            }
-        }
-        if disconnected && pending.is_empty() {
-            break;
-        }
-    }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn sink_loop(
-    sinks: &mut [&mut (dyn PoseSink + Send)],
-    rx: &Receiver<ToSink>,
-    realtime: bool,
-    record: bool,
-    clock_ns: Option<fn() -> u64>,
-    budget: Duration,
-    counters: &Counters,
-    stop: &AtomicBool,
-    mut pose_hook: Option<&mut PoseHook>,
-) -> SinkOutcome {
-    let mut out = SinkOutcome {
-        published: 0,
-        latencies_ms: Vec::with_capacity(4096),
-        estimated: Vec::with_capacity(if record { 4096 } else { 0 }),
-        error: None,
-        resets: 0,
-        flagged: 0,
-    };
-    let mut ring = 0usize;
-    while let Ok(m) = rx.recv() {
-        let t0 = Instant::now();
-        let mut failed = false;
-        for (i, s) in sinks.iter_mut().enumerate() {
-            if let Err(e) = s.publish(&m.pose) {
-                counters.sink_errors.fetch_add(1, Ordering::Relaxed);
-                failed = true;
-                if out.error.is_none() {
-                    out.error = Some((i, e));
-                }
-            }
-        }
-        let done = Instant::now();
-        if done - t0 > budget {
-            counters.over_publish.fetch_add(1, Ordering::Relaxed);
-            counters.warn_late(Late::Publish, Some(done - t0), budget);
-        }
-        if failed && !realtime {
-            stop.store(true, Ordering::Relaxed);
-            break;
-        }
-        let latency_ms = if realtime {
-            match clock_ns {
-                Some(c) => c().saturating_sub(m.pose.timestamp_ns) as f64 * 1e-6,
-                None => (done - m.ingest).as_secs_f64() * 1e3,
-            }
-        } else {
-            (m.busy + (done - t0)).as_secs_f64() * 1e3
-        };
-        if out.latencies_ms.len() < MAX_LATENCY_SAMPLES {
-            out.latencies_ms.push(latency_ms);
-        } else {
-            out.latencies_ms[ring % MAX_LATENCY_SAMPLES] = latency_ms;
-            ring += 1;
-        }
-        if let Some(h) = pose_hook.as_deref_mut() {
-            h(&m.pose, latency_ms);
-        }
-        out.published += 1;
-        if m.pose.status.contains(PoseStatus::SCALE_UNOBSERVED)
-            || m.pose.status.contains(PoseStatus::DEGRADED)
-        {
-            out.flagged += 1;
-        }
-        out.resets = out.resets.max(m.pose.reset_counter);
-        if record {
-            out.estimated.push(TimedPose {
-                sequence: m.pose.sequence,
-                timestamp_ns: m.pose.timestamp_ns,
-                t_world_rig: m.pose.t_world_rig,
-                status: m.pose.status,
-            });
-        }
-    }
-    // Drain so the estimation stage is never blocked on a dead sink.
-    while rx.try_recv().is_ok() {}
-    for (i, s) in sinks.iter_mut().enumerate() {
-        if let Err(e) = s.finish() {
-            if out.error.is_none() {
-                out.error = Some((i, e));
-            }
-        }
-    }
-    out
 }
 
 /// `replay`: the whole pipeline on a source in offline mode (every frame
@@ -1106,6 +692,8 @@ mod tests {
     use super::*;
     use crate::pipeline::sources::{MemorySource, RotatingSky, VecSink};
     use crate::pipeline::FrameSet;
+    use crate::pipeline::SinkError;
+    use crate::track::GrayImage;
 
     fn black_frames(rig: &Rig, n: usize) -> Vec<FrameSet> {
         (0..n)

@@ -64,9 +64,12 @@
 //! With / without (`--no-ba`), 5 pyramid levels, the metric scale on (with
 //! BA the figures start at the first metric pose, `metric_scale`): built-in
 //! flight 0.005 % / 0.256 %, photo-textured flight (seed 7, six photographs)
-//! 0.012 % / 0.242 %. With 3 levels and before the metric scale: 0.021 % /
-//! 0.257 %, 0.046 % / 0.181 %, and 3000 frame sets 0.0059 % / 0.227 % (not
-//! re-measured). Before the offset scale the same
+//! 0.012 % / 0.242 %; 3000 frame sets (`sim --frames 3000`, the bag
+//! replayed) 0.080 % with BA (115.7 m, rigid alignment 0.094 %, scale error
+//! 1.91 %). With 3 levels and before the metric scale: 0.021 % / 0.257 %,
+//! 0.046 % / 0.181 %, and 3000 frame sets 0.227 % without BA (its figure
+//! with BA was written as 0.0059 % here and 0.011 % in the README; the
+//! 0.080 % above, measured, replaces both). Before the offset scale the same
 //! windows gave 0.180 %, 0.112 % and 0.243 % (and `update_structure` made the
 //! long flight drift apart: 0.54 %, hence it was off then; it is on now).
 //! Offline replay is reproducible: the estimation stage waits for the job in
@@ -135,8 +138,10 @@ impl Default for BaConfig {
             outlier_px: 3.0,
             refine_frames: true,
             // On since the window estimates the offset scale: 3000-frame
-            // flight 0.0059 % with it, 0.0071 % without (before the offset
-            // scale it made the windows drift apart: 0.54 %).
+            // flight 0.0059 % with it, 0.0071 % without (3 levels, before
+            // the metric scale; before the offset scale it made the windows
+            // drift apart: 0.54 %). With 5 levels and the metric scale the
+            // 3000-frame flight measures 0.080 % with it (module doc).
             update_structure: true,
             estimate_offset_scale: true,
         }

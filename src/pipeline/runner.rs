@@ -1,4 +1,6 @@
-//! Threads, queues and the replay report.
+//! Threads, queues and the replay report. Each thread's work is a stage
+//! type in `stages` (source, tracking, estimation, publish); [`Pipeline::run`]
+//! builds them, starts their threads and gathers what they hand back.
 //!
 //! # Threads (all scoped: they borrow the [`Pipeline`]'s state, no globals)
 //! - **driver** (the calling thread): pulls frame sets from the source,
@@ -66,7 +68,9 @@ use crate::config::{Config, Rig};
 
 #[path = "stages.rs"]
 mod stages;
-use stages::{channels, Budgets, EstimationStage, PublishStage, SourceStage, TrackingStage};
+use stages::{
+    channels, Budgets, EstimationStage, PublishStage, SinkOutcome, SourceStage, TrackingStage,
+};
 
 /// How the pipeline treats time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -608,6 +612,18 @@ impl Pipeline {
                 return Err(PipelineError::Sink { index, source });
             }
         }
+        Ok(self.report(frames, wall_s, outcome, source_stage.ground_truth))
+    }
+
+    /// The report of a run that read `frames` frame sets in `wall_s`,
+    /// evaluated against `ground_truth`.
+    fn report(
+        &self,
+        frames: u64,
+        wall_s: f64,
+        outcome: SinkOutcome,
+        ground_truth: Vec<TimedPose>,
+    ) -> ReplayReport {
         let mut report = ReplayReport {
             frames,
             published: outcome.published,
@@ -623,7 +639,7 @@ impl Pipeline {
             dropped: frames.saturating_sub(outcome.published),
             flagged_frames: outcome.flagged,
             latency_ms: percentiles(outcome.latencies_ms),
-            counters: counters.snapshot(),
+            counters: self.counters.snapshot(),
             odometry: self.odometry.stats(),
             ba: self.odometry.ba_stats(),
             metric: self.odometry.metric_stats(),
@@ -631,11 +647,11 @@ impl Pipeline {
             units_per_m: self.odometry.metric().units_per_m(),
             scale_sigma: self.odometry.metric().sigma_rel(),
             estimated: outcome.estimated,
-            ground_truth: source_stage.ground_truth,
+            ground_truth,
             ..ReplayReport::default()
         };
         report.evaluate();
-        Ok(report)
+        report
     }
 }
 

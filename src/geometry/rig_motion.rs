@@ -364,7 +364,7 @@ mod tests {
             cam: Vec::new(),
             offset_rad: Vec::new(),
         };
-        for k in 0..2 {
+        for (k, &offset_px) in offset_px.iter().enumerate() {
             let f = rig.cameras[k].model.fx;
             for i in 0..120 {
                 let d: f64 = rng.gen_range(3.0..8.0);
@@ -376,7 +376,7 @@ mod tests {
                 };
                 let x_2 = r * x_1 + t;
                 let mut b_2 = x_2.normalize();
-                let offset = if i < 12 { offset_px[k] / f } else { 0.0 };
+                let offset = if i < 12 { offset_px / f } else { 0.0 };
                 if offset > 0.0 {
                     let n = t.cross(&(r * x_1)).normalize();
                     let sign = if i % 2 == 0 { 1.0 } else { -1.0 };

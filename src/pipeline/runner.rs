@@ -599,7 +599,7 @@ impl Pipeline {
             }
         });
         let wall_s = start.elapsed().as_secs_f64();
-        let outcome = outcome?;
+        let mut outcome = outcome?;
         let frames = source_stage.frames;
         if let Some(source) = source_stage.error {
             return Err(PipelineError::Source {
@@ -607,7 +607,7 @@ impl Pipeline {
                 source,
             });
         }
-        if let Some((index, source)) = outcome.error {
+        if let Some((index, source)) = outcome.error.take() {
             if !realtime {
                 return Err(PipelineError::Sink { index, source });
             }

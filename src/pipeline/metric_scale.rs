@@ -235,6 +235,31 @@ impl MetricScale {
         self.inconsistent = false;
     }
 
+    /// The trajectory re-initialised with its units carried across the gap
+    /// by the last speed (`speed * dt`, a guess good to `sigma_rel`): the
+    /// estimate stays as the prior of the new units, its variance grows by
+    /// `sigma_rel^2`, and the scale is unknown again until [`min_windows`]
+    /// windows agree on it. Publishing stays continuous: when it is known
+    /// again the new scale is anchored at the current position.
+    ///
+    /// [`min_windows`]: MetricScaleOptions::min_windows
+    pub fn bridge(&mut self, sigma_rel: f64) {
+        if let Some((_, p)) = self.filter.as_mut() {
+            *p += sigma_rel * sigma_rel;
+        }
+        self.fused_since_start = 0;
+        self.rejected_in_row = 0;
+        if self.metric {
+            self.stats.lost += 1;
+            tracing::warn!(
+                sigma_pct = 100.0 * sigma_rel,
+                "metric scale lost: the trajectory re-initialised, its units carried by the last speed"
+            );
+        }
+        self.metric = false;
+        self.inconsistent = false;
+    }
+
     /// Per frame set: the random walk of the scale over the path flown,
     /// and the loss of a known scale that was not re-observed in time.
     pub fn step(&mut self, p_units: &Vector3<f64>) {
@@ -570,5 +595,57 @@ mod tests {
         let mut q = pose_at(p);
         m.publish(&mut q);
         assert!(q.status.contains(PoseStatus::SCALE_UNOBSERVED));
+    }
+
+    #[test]
+    fn a_bridge_makes_the_scale_unknown_until_windows_agree_and_stays_continuous() {
+        let mut m = MetricScale::new(MetricScaleOptions::default());
+        let p = Vector3::new(4.0, 0.0, 0.0);
+        for _ in 0..4 {
+            m.observe(&window(4.0, 0.01), &p);
+        }
+        assert!(m.is_metric());
+        // Re-initialised at p_units = 8 (2 m); the carried units are 10 % off.
+        let at = Vector3::new(8.0, 0.0, 0.0);
+        let mut before = pose_at(at);
+        m.publish(&mut before);
+        m.bridge(0.3);
+        assert!(!m.is_metric());
+        assert_eq!(m.stats().lost, 1);
+        assert!(m.sigma_rel() > 0.29, "sigma {}", m.sigma_rel());
+        let mut q = pose_at(at);
+        m.publish(&mut q);
+        assert!(q.status.contains(PoseStatus::SCALE_UNOBSERVED));
+        // The covariance says the scale is a guess: 30 % of the 2 m.
+        assert!(from_upper_triangle(&q.covariance)[(0, 0)] > 0.25 * 0.36);
+        // Windows of the new units (4.4 per metre): unknown until
+        // min_windows agree, then known again at the new scale, anchored
+        // at the current position (no jump there).
+        for i in 0..2 {
+            assert_eq!(
+                m.observe(&window(4.4, 0.01), &at),
+                Observed::Fused,
+                "window {i}"
+            );
+            assert!(!m.is_metric());
+        }
+        m.observe(&window(4.4, 0.01), &at);
+        assert!(m.is_metric());
+        assert!(
+            (m.units_per_m() / 4.4 - 1.0).abs() < 0.01,
+            "u {}",
+            m.units_per_m()
+        );
+        let mut after = pose_at(at);
+        m.publish(&mut after);
+        let jump =
+            (after.t_world_rig.translation.vector - before.t_world_rig.translation.vector).norm();
+        assert!(jump < 1e-9, "jump {jump}");
+        assert_eq!(after.reset_counter, before.reset_counter);
+        // 0.44 units further is 0.1 m further in metres.
+        let mut next = pose_at(Vector3::new(8.44, 0.0, 0.0));
+        m.publish(&mut next);
+        let moved = next.t_world_rig.translation.x - after.t_world_rig.translation.x;
+        assert!((moved - 0.1).abs() < 1e-3, "moved {moved}");
     }
 }

@@ -87,6 +87,9 @@ const MAX_DEPTH_M: f64 = 500.0;
 const MODEL_ROT_SIGMA_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
 const MODEL_DIR_SIGMA_RAD: f64 = 0.01;
 const MODEL_REL_SCALE_SIGMA: f64 = 0.01;
+/// Relative sigma of a scale carried by the last speed (`speed * dt`):
+/// the vehicle may have sped up or slowed down since it was measured.
+const SPEED_CARRY_SIGMA: f64 = 0.3;
 /// Position and angle variance added per frame set while lost.
 const LOST_VAR_M2: f64 = 0.05 * 0.05;
 const LOST_VAR_RAD2: f64 = 0.01 * 0.01;
@@ -517,8 +520,15 @@ impl Odometry {
                 // baseline: new length units.
                 if self.speed_m_s.is_none() {
                     b.forget_offset_scale();
-                    self.metric.forget();
                 }
+            }
+            // The new trajectory's units: the initial baseline (new units,
+            // nothing known), or the last speed carried across the gap (a
+            // guess: frame_scale gives it 30 %), to be re-observed.
+            if self.speed_m_s.is_none() {
+                self.metric.forget();
+            } else {
+                self.metric.bridge(SPEED_CARRY_SIGMA);
             }
         }
         self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0)
@@ -723,7 +733,7 @@ impl Odometry {
             };
             return ScaleChoice {
                 scale,
-                var: (0.3 * scale).powi(2),
+                var: (SPEED_CARRY_SIGMA * scale).powi(2),
                 observed: false,
                 fallback: false,
             };
@@ -749,7 +759,7 @@ impl Odometry {
         };
         ScaleChoice {
             scale,
-            var: (0.3 * scale).powi(2),
+            var: (SPEED_CARRY_SIGMA * scale).powi(2),
             observed: false,
             fallback: true,
         }

@@ -5,10 +5,8 @@
 //! is re-observed: every pose it publishes unflagged has the right scale.
 
 use spherevo::config::{Config, RigConfig};
-use spherevo::pipeline::{
-    run_offline, FrameSource, MemorySource, PoseEstimate, PoseSink, PoseStatus, RenderedSource,
-    VecSink,
-};
+use spherevo::pipeline::{run_offline, FrameSource, PoseEstimate, PoseSink, PoseStatus, VecSink};
+use spherevo::sim::sources::{MemorySource, RenderedSource};
 
 const FRAMES: u64 = 600;
 /// Frame sets 270..360 (9 s to 12 s at 30 fps) see textureless walls.

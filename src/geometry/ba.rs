@@ -91,8 +91,8 @@ use super::camera::CameraModel;
 use crate::geometry::lm::{
     self, LmProblem, LmSettings, LmStop, NonFiniteStep, StepSolve, StepTrial,
 };
-pub use crate::geometry::robust_loss::LossKind;
 use crate::geometry::rig::Rig;
+pub use crate::geometry::robust_loss::LossKind;
 use crate::geometry::robust_loss::RobustLoss;
 
 /// One camera of the rig as the cost needs it.

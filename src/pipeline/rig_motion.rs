@@ -179,7 +179,8 @@ impl RigMotionEstimator {
         cam: &[u8],
     ) -> Result<RigMotion, EstimateError> {
         self.mask.clear();
-        let rays = RayPairs::new(b_1, b_2, cam, &self.centres_rig)?;
+        // The lengths checked once, before any work.
+        RayPairs::new(b_1, b_2, cam, &self.centres_rig)?;
         let est = self.central.estimate(b_1, b_2)?;
         self.mask.extend_from_slice(self.central.inliers());
         let num_inliers = if self.per_camera {
@@ -196,6 +197,7 @@ impl RigMotionEstimator {
         };
         if self.refine == RefineKind::Generalized && !est.pure_rotation {
             let mut mask = std::mem::take(&mut self.mask);
+            let rays = RayPairs::new(b_1, b_2, cam, &self.centres_rig)?;
             let refined = refine_generalized_reclassify_per_camera(
                 &est.pose,
                 &rays,

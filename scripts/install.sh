@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs the spherevo daemon on the vehicle's computer (run as root):
+# Installs the spherevo daemon on the vehicle's computer (run as root), for systems
+# without dpkg (on Debian-based images, prefer the package: scripts/build-deb.sh):
 #   binary  -> /usr/local/bin/spherevo            (from target/release, or $SPHEREVO_BIN)
 #   unit    -> /etc/systemd/system/spherevo.service
 #   config  -> /etc/spherevo/spherevo.toml        (only if none exists: never overwritten)
@@ -20,7 +21,7 @@ while [ $# -gt 0 ]; do
         --prefix) prefix="$2"; shift 2 ;;
         --no-reload) reload=0; shift ;;
         --bin) bin="$2"; shift 2 ;;
-        -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
         *) echo "install.sh: unknown option $1" >&2; exit 2 ;;
     esac
 done
@@ -38,14 +39,10 @@ install -D -m 0755 "$bin" "$prefix/bin/spherevo"
 
 unit_src="$here/systemd/spherevo.service"
 unit_dst=/etc/systemd/system/spherevo.service
-if [ "$prefix" = /usr/local ]; then
-    install -D -m 0644 "$unit_src" "$unit_dst"
-else
-    # Point ExecStart at the chosen prefix.
-    sed "s#/usr/local/bin/spherevo#$prefix/bin/spherevo#" "$unit_src" > "$unit_dst.tmp"
-    install -D -m 0644 "$unit_dst.tmp" "$unit_dst"
-    rm -f "$unit_dst.tmp"
-fi
+# The unit names the packaged path (/usr/bin/spherevo): point ExecStart at the prefix.
+sed "s#/usr/bin/spherevo#$prefix/bin/spherevo#" "$unit_src" > "$unit_dst.tmp"
+install -D -m 0644 "$unit_dst.tmp" "$unit_dst"
+rm -f "$unit_dst.tmp"
 
 install -d -m 0755 /etc/spherevo
 if [ -e /etc/spherevo/spherevo.toml ]; then

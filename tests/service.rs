@@ -545,15 +545,13 @@ fn sigterm_stops_a_long_run_flushes_the_sinks_and_exits_0() {
 }
 
 /// The shipped unit, with ExecStart pointing at the built binary (verify
-/// checks that the executable exists; /usr/local/bin/spherevo does only on
+/// checks that the executable exists; /usr/bin/spherevo does only on
 /// an installed system).
 #[test]
 fn systemd_unit_verifies_clean() {
     let unit = Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/spherevo.service");
     let text = std::fs::read_to_string(&unit).unwrap();
-    assert!(
-        text.contains("ExecStart=/usr/local/bin/spherevo run --config /etc/spherevo/spherevo.toml")
-    );
+    assert!(text.contains("ExecStart=/usr/bin/spherevo run --config /etc/spherevo/spherevo.toml"));
     for must in [
         "Type=notify",
         "WatchdogSec=",
@@ -572,7 +570,7 @@ fn systemd_unit_verifies_clean() {
     std::fs::write(
         &copy,
         text.replace(
-            "ExecStart=/usr/local/bin/spherevo",
+            "ExecStart=/usr/bin/spherevo",
             &format!("ExecStart={}", env!("CARGO_BIN_EXE_spherevo")),
         ),
     )

@@ -21,10 +21,13 @@
 //!   only, `STATUS=`, `STOPPING=1`.
 //! - [`signals`]: SIGTERM/SIGINT stop the pipeline; sinks are flushed and
 //!   the run returns normally (exit 0).
+//! - [`hang`]: a test hook (`SPHEREVO_TEST_HANG_FILE`, honoured only when set)
+//!   that hangs the publish path, for the watchdog test under systemd.
 //!
 //! No global state besides the signal handlers, which live only during
 //! [`Service::run`].
 
+pub mod hang;
 pub mod health;
 pub mod logging;
 pub mod notify;
@@ -126,8 +129,15 @@ impl ServiceBuilder {
             last_pose_ms: AtomicU64::new(0),
         });
         let hook_shared = Arc::clone(&shared);
+        let mut hang = hang::HangHook::from_env();
+        if hang.enabled() {
+            tracing::warn!("{} is set: the test hook can hang the pipeline", hang::ENV);
+        }
         pipeline.set_pose_hook(move |pose, latency_ms| {
             let now = Instant::now();
+            if hang.triggered(now) {
+                hang.hang();
+            }
             hook_shared.pose(now);
             lock(&hook_shared.notifier)
                 .pose_published(Duration::from_secs_f64(latency_ms.max(0.0) * 1e-3), now);

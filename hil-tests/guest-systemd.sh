@@ -1,0 +1,132 @@
+# Scenarios of the systemd guest (hil-tests/run-systemd), run by the unit
+# hil-guest.service once the guest booted into hil.target (systemd as PID 1;
+# spherevo.service is enabled by its package but only wanted by
+# multi-user.target, so it starts when this script says so). Results go to
+# /mnt/out (the host's share); hil-tests/check_systemd.py judges them.
+#
+# Times in $OUT/events.txt (`name t_us`) are CLOCK_MONOTONIC microseconds, as
+# systemd's *TimestampMonotonic properties and the poses' timestamps (VPE
+# `usec` on MAVLink, `t` of the iceoryx2 subscriber) are.
+set -u
+OUT=/mnt/out
+IN=/in
+CFG=/etc/spherevo/spherevo.toml
+PHASE=$(cat /mnt/in/phase 2>/dev/null || echo 45)
+DEVICES=/dev/video0,/dev/video1,/dev/video2
+HANG_FILE=/tmp/spherevo-hang
+mono_us() { awk '{printf "%.0f\n", $1 * 1000000}' /proc/uptime; }
+event() { echo "$1 ${2:-$(mono_us)}" >>"$OUT/events.txt"; echo "HIL-EVENT $1"; }
+prop() { systemctl show spherevo -p "$1" --value; }
+# wait_for SECONDS COMMAND...: polls COMMAND every 0.2 s until it succeeds.
+wait_for() {
+    local n=$(( $1 * 5 ))
+    shift
+    while [ "$n" -gt 0 ]; do
+        "$@" && return 0
+        sleep 0.2
+        n=$((n - 1))
+    done
+    return 1
+}
+restarts_above() { [ "$(prop NRestarts)" -gt "$1" ] && [ "$(prop ActiveState)" = active ]; }
+
+: >"$OUT/events.txt"
+echo "HIL: systemd $(systemctl --version | head -n 1 | cut -d' ' -f2), nproc=$(nproc)"
+# Keep the MAVLink port open for the whole run (the 8250 driver shuts a port
+# down on its last close).
+stty -F /dev/ttyS1 raw -echo 921600 2>/dev/null
+exec 7<>/dev/ttyS1
+
+# ---- the package as installed ----
+{
+    echo "is-enabled $(systemctl is-enabled spherevo 2>&1)"
+    echo "user $(id spherevo 2>&1)"
+    ls -l /dev/video0 /dev/ttyS1 2>&1
+    dpkg-query -W -f='package ${Package} ${Version} ${Architecture}\n' spherevo
+    dpkg-query -W -f='${Conffiles}\n' spherevo | sed '/^$/d; s/^ */conffile /'
+    dpkg -L spherevo | sed 's/^/file /'
+} >"$OUT/package.txt" 2>&1
+cat "$OUT/package.txt"
+
+# ---- the guest's speed (as guest.sh): feed at what the daemon keeps up with ----
+timeout 120 spherevo replay "$IN/small.mcap" --config "$CFG" --json >"$OUT/speed.log" 2>&1
+FPS=$(tail -n 1 "$OUT/speed.log" | sed -n 's/.*"frame_sets_per_s":\([0-9.]*\).*/\1/p')
+if [ -f /mnt/in/rate ]; then RATE=$(cat /mnt/in/rate); else
+    RATE=$(awk -v f="${FPS:-1}" 'BEGIN { r = 0.7 * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
+fi
+echo "$RATE" >"$OUT/rate"
+echo "HIL: guest pipeline speed ${FPS:-?} frame sets/s offline; feed rate $RATE"
+
+# ---- the cameras: one looped feeder for the whole run ----
+timeout 1200 spherevo feed "$IN/flight.mcap" --devices "$DEVICES" --rate "$RATE" --loop \
+    --duration 1100 --json >"$OUT/feed.log" 2>&1 &
+feeder=$!
+wait_for 120 grep -q "start_ns=" "$OUT/feed.log"
+event feeder-playing
+
+# ---- 1 readiness: systemctl start returns at READY=1 ----
+event start
+timeout 60 systemctl start spherevo
+echo "HIL: systemctl start status $?"
+event exec-start "$(prop ExecMainStartTimestampMonotonic)"
+event ready "$(prop ActiveEnterTimestampMonotonic)"
+echo "HIL: spherevo $(prop ActiveState)/$(prop SubState), main pid $(prop MainPID)"
+
+# An iceoryx2 consumer as the service's user, for the whole run: it must get
+# poses again after each restart (the publisher's node is new, the service is
+# the same; the restarted daemon removes the dead node).
+timeout 900 runuser -u spherevo -- /usr/local/bin/pose_subscriber spherevo/pose --timeout 600 \
+    >"$OUT/subscriber.log" 2>"$OUT/subscriber.err" &
+subscriber=$!
+sleep "$PHASE"
+
+# ---- 2 watchdog: the test hook hangs the publish path; WatchdogSec fires ----
+n0=$(prop NRestarts)
+event hang
+touch "$HANG_FILE"
+if wait_for 60 restarts_above "$n0"; then
+    event hang-restarted "$(prop ExecMainStartTimestampMonotonic)"
+    event hang-ready "$(prop ActiveEnterTimestampMonotonic)"
+else
+    echo "HIL: no restart after the hang: $(prop ActiveState)/$(prop Result)"
+fi
+echo "HIL: after the hang: NRestarts=$(prop NRestarts) $(prop ActiveState)/$(prop SubState)"
+sleep "$PHASE"
+
+# ---- 3 crash: SIGKILL of the main process; Restart=on-failure ----
+n1=$(prop NRestarts)
+event kill
+kill -KILL "$(prop MainPID)"
+if wait_for 60 restarts_above "$n1"; then
+    event kill-restarted "$(prop ExecMainStartTimestampMonotonic)"
+    event kill-ready "$(prop ActiveEnterTimestampMonotonic)"
+else
+    echo "HIL: no restart after SIGKILL: $(prop ActiveState)/$(prop Result)"
+fi
+echo "HIL: after SIGKILL: NRestarts=$(prop NRestarts) $(prop ActiveState)/$(prop SubState)"
+sleep "$PHASE"
+
+# ---- 4 clean stop ----
+event stop
+timeout 30 systemctl stop spherevo
+echo "HIL: systemctl stop status $?"
+event stopped
+{
+    echo "state $(prop ActiveState)/$(prop SubState)"
+    echo "result $(prop Result)"
+    echo "exec_main_status $(prop ExecMainStatus)"
+    echo "exec_main_code $(prop ExecMainCode)"
+    echo "nrestarts $(prop NRestarts)"
+} >"$OUT/stop.txt"
+cat "$OUT/stop.txt"
+sleep 1
+ls -A /dev/shm >"$OUT/shm-after.txt"
+kill -TERM "$subscriber" "$feeder" 2>/dev/null
+wait "$subscriber" "$feeder" 2>/dev/null
+
+# ---- 5 the journal ----
+journalctl -u spherevo --no-pager -o short-monotonic >"$OUT/journal.txt" 2>&1
+journalctl -u spherevo --no-pager -o json >"$OUT/journal.json" 2>&1
+echo "HIL: journal: $(wc -l <"$OUT/journal.txt") lines"
+exec 7>&-
+echo "HIL: scenarios done"

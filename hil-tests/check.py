@@ -353,6 +353,68 @@ def record_killed(out, args):
     check(r.returncode == 1 and "truncated" in r.stderr, "--strict refuses the partial bag (truncated)")
 
 
+def gpio(out, args):
+    """Scenario 3: frame sets assembled on the daemon's trigger pulses on a
+    gpio-sim line; the rising edges seen by the guest's witness (gpio_edges)
+    against the frame sets the recorder wrote and their timestamps (the pulse
+    times the daemon reported, read back by a host replay of the bag)."""
+    status = open(os.path.join(out, "gpio.txt")).read().strip() \
+        if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"
+    say("scenario 3 gpio: " + status)
+    if not status.startswith("run:"):
+        check(status.startswith("not run:"), "gpio scenario set up (or the kernel has no gpio-sim)")
+        return
+    setup = open(os.path.join(out, "gpio-setup.txt")).read().split()
+    rate = float(setup[setup.index("rate_hz") + 1])
+    period_ns = 1e9 / rate
+    edges = []
+    for line in open(os.path.join(out, "gpio-edges.txt")):
+        if line.strip().isdigit():
+            edges.append(int(line))
+    rec = last_json(os.path.join(out, "record-gpio.log"))
+    check(rec is not None, "the recorder in gpio mode printed its JSON summary")
+    if rec is None:
+        return
+    asm = rec["assembly"]
+    pulses_in = rec["wall_s"] * rate
+    say(f"    trigger {rate:.2f} Hz for {rec['wall_s']:.1f} s (~{pulses_in:.0f} pulses): "
+        f"{len(edges)} rising edges seen on the line; {rec['frame_sets']} complete frame sets written, "
+        f"{rec['incomplete_skipped']} incomplete; assembly {asm}")
+    check(len(edges) >= 0.8 * pulses_in, f"the line pulsed at the trigger rate ({len(edges)} edges, ~{pulses_in:.0f} expected)")
+    check(0.5 * len(edges) <= rec["frame_sets"] <= len(edges) + 1,
+          f"frame sets assembled on the edges: {rec['frame_sets']} of {len(edges)} edges "
+          f"({100.0 * rec['frame_sets'] / max(len(edges), 1):.0f} %)")
+    if len(edges) >= 3:
+        d = [b - a for a, b in zip(edges, edges[1:])]
+        dev = sorted(abs(x - period_ns) * 1e-6 for x in d)
+        say(f"    edge period: mean {sum(d) / len(d) * 1e-6:.2f} ms (nominal {period_ns * 1e-6:.2f} ms), "
+            f"|deviation| median {dev[len(dev) // 2]:.3f} ms, max {dev[-1]:.3f} ms")
+    bag = os.path.join(out, "gpio.mcap")
+    tum = os.path.join(out, "gpio.tum")
+    if not os.path.exists(bag):
+        check(False, "the gpio bag came back over 9p")
+        return
+    r = subprocess.run([args.bin, "replay", bag, "--tum", tum, "--json"], capture_output=True, text=True, timeout=240)
+    check(r.returncode == 0, f"host replay of the gpio bag (exit {r.returncode} {r.stderr.strip()[-200:]})")
+    sets = [t for t, *_ in read_tum(tum)]
+    if not sets or not edges:
+        check(False, "frame-set timestamps and edges to compare")
+        return
+    # Each set's timestamp (the daemon's pulse time) against the nearest edge
+    # the witness saw: the witness reads the line after the daemon set it.
+    off = []
+    j = 0
+    for t in sets:
+        while j + 1 < len(edges) and abs(edges[j + 1] - t) <= abs(edges[j] - t):
+            j += 1
+        off.append((edges[j] - t) * 1e-6)
+    a = sorted(abs(x) for x in off)
+    p95 = a[min(len(a) - 1, int(0.95 * len(a)))]
+    say(f"    frame-set timestamps vs the edges ({len(off)} sets with a pose): offset median "
+        f"{sorted(off)[len(off) // 2]:.3f} ms, |offset| p95 {p95:.3f} ms, max {a[-1]:.3f} ms")
+    check(p95 < period_ns * 1e-6 / 4, f"every frame set sits on an edge (|offset| p95 {p95:.2f} ms < a quarter period)")
+
+
 def last_json_text(text):
     for line in reversed(text.splitlines()):
         line = line.strip()
@@ -386,7 +448,7 @@ def main():
     nominal(out, args, gt)
     lost(out, args)
     mavlink(out, gt)
-    say("scenario 3 gpio: " + (open(os.path.join(out, "gpio.txt")).read().strip() if os.path.exists(os.path.join(out, "gpio.txt")) else "no result"))
+    gpio(out, args)
     record_killed(out, args)
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
     with open(os.path.join(out, "summary.txt"), "w") as f:

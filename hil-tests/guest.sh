@@ -97,12 +97,51 @@ event lost-feeder-done
 sleep 2
 stop_run "$run" lost
 
-# ---- 3 GPIO trigger: needs gpio-sim (or gpio-mockup) in the kernel ----
+# ---- 3 GPIO trigger on a gpio-sim line (module built by the harness) ----
+# The daemon requests the line as an output and pulses it at rate_hz
+# (src/camera/trigger.rs); frame sets are built around its pulses. The guest
+# creates the simulated chip through configfs, points [trigger] at it, feeds
+# the cameras at the same rate, and gpio_edges (hil-tests/gpio_edges.c)
+# witnesses the line's rising edges in sysfs, independently of the daemon.
+gpio_scenario() {
+    mountpoint -q /sys/kernel/config || mount -t configfs none /sys/kernel/config || return 1
+    G=/sys/kernel/config/gpio-sim/hil
+    mkdir "$G" "$G/gpio-bank0" || return 1
+    echo 4 >"$G/gpio-bank0/num_lines"
+    echo 1 >"$G/live" || return 1
+    CHIP=$(cat "$G/gpio-bank0/chip_name")
+    VAL=/sys/devices/platform/$(cat "$G/dev_name")/$CHIP/sim_gpio0/value
+    [ -e "/dev/$CHIP" ] && [ -r "$VAL" ] || { echo "HIL: no /dev/$CHIP or $VAL"; return 1; }
+    GRATE=$(awk -v r="$RATE" 'BEGIN { printf "%.3f\n", 10 * r }')
+    GDUR=${HIL_GPIO_S:-20}
+    awk -v chip="/dev/$CHIP" -v rate="$GRATE" '
+        $0 == "mode = \"free-run\"" { print "mode = \"gpio\""; print "chip = \"" chip "\"";
+            print "line = 0"; print "rate_hz = " rate; print "pulse_us = 20000"; next } { print }' \
+        "$CFG" >/tmp/gpio.toml
+    echo "chip /dev/$CHIP line 0 rate_hz $GRATE value $VAL" >"$OUT/gpio-setup.txt"
+    cat "$OUT/gpio-setup.txt"
+    feed "$OUT/feed-gpio.log" --loop --duration $((GDUR + 30))
+    gpio_edges "$VAL" $((GDUR + 8)) 500 >"$OUT/gpio-edges.txt" 2>"$OUT/gpio-edges.log" &
+    witness=$!
+    event gpio-record-start
+    timeout $((GDUR + 30)) spherevo record --config /tmp/gpio.toml --out /tmp/gpio.mcap \
+        --duration "$GDUR" --json >"$OUT/record-gpio.log" 2>&1
+    echo "HIL: gpio record status $?"
+    event gpio-record-done
+    kill -TERM "$feeder" 2>/dev/null
+    wait "$feeder"
+    kill -TERM "$witness" 2>/dev/null
+    wait "$witness"
+    cp /tmp/gpio.mcap "$OUT/gpio.mcap" 2>/dev/null
+    rm -f /tmp/gpio.mcap
+    echo 0 >"$G/live"
+    echo "run: $(wc -l <"$OUT/gpio-edges.txt") rising edges seen on $CHIP line 0" >"$OUT/gpio.txt"
+}
 echo "HIL-SCENARIO gpio"
 if [ -e "$IN/gpio-sim" ]; then
-    echo "gpio-sim is available but not exercised by this harness yet" >"$OUT/gpio.txt"
+    gpio_scenario || echo "failed: the gpio-sim chip could not be set up" >"$OUT/gpio.txt"
 else
-    echo "not run: the kernel package ships neither gpio-sim nor gpio-mockup (CONFIG_GPIO_SIM and CONFIG_GPIO_MOCKUP unset); gpio mode is covered by unit tests only" >"$OUT/gpio.txt"
+    echo "not run: no gpio-sim module for this kernel (CONFIG_GPIO_SIM unset and the harness built none)" >"$OUT/gpio.txt"
 fi
 cat "$OUT/gpio.txt"
 

@@ -11,22 +11,40 @@ set -u
 OUT=/mnt/out
 IN=/in
 CFG=/etc/spherevo/spherevo.toml
-PHASE=$(cat /mnt/in/phase 2>/dev/null || echo 45)
+PHASE_MAX=$(cat /mnt/in/phase 2>/dev/null || echo 150)
+TAIL=15
 DEVICES=/dev/video0,/dev/video1,/dev/video2
 HANG_FILE=/tmp/spherevo-hang
 mono_us() { awk '{printf "%.0f\n", $1 * 1000000}' /proc/uptime; }
 event() { echo "$1 ${2:-$(mono_us)}" >>"$OUT/events.txt"; echo "HIL-EVENT $1"; }
 prop() { systemctl show spherevo -p "$1" --value; }
-# wait_for SECONDS COMMAND...: polls COMMAND every 0.2 s until it succeeds.
+# wait_for SECONDS COMMAND...: polls COMMAND until it succeeds, at most SECONDS.
 wait_for() {
-    local n=$(( $1 * 5 ))
+    local end
+    end=$(awk -v s="$1" '{printf "%d\n", $1 + s}' /proc/uptime)
     shift
-    while [ "$n" -gt 0 ]; do
+    while :; do
         "$@" && return 0
+        [ "$(cut -d. -f1 /proc/uptime)" -lt "$end" ] || return 1
         sleep 0.2
-        n=$((n - 1))
     done
-    return 1
+}
+# metric_since T_US: the consumer got a pose with a known metric scale (status
+# without SCALE_UNOBSERVED, 0x8) stamped at or after T_US; only those reach MAVLink.
+metric_since() {
+    awk -v t0="$1" '$1 == "seq" && $4 * 1e6 >= t0 && match($0, /status 0x[0-9a-f]+/) {
+        s = substr($0, RSTART, RLENGTH); if (substr(s, length(s), 1) ~ /[0-7]/) { n++ } }
+        END { exit !(n > 0) }' "$OUT/subscriber.log"
+}
+# phase NAME SINCE_US: poses flow until the daemon knows its scale again, then
+# $TAIL seconds more (MAVLink), at most $PHASE_MAX seconds in all.
+phase() {
+    if wait_for "$PHASE_MAX" metric_since "$2"; then
+        event "$1-metric"
+    else
+        echo "HIL: $1: no pose with a metric scale within ${PHASE_MAX}s"
+    fi
+    sleep "$TAIL"
 }
 restarts_above() { [ "$(prop NRestarts)" -gt "$1" ] && [ "$(prop ActiveState)" = active ]; }
 
@@ -49,7 +67,9 @@ exec 7<>/dev/ttyS1
 cat "$OUT/package.txt"
 
 # ---- the guest's speed (as guest.sh): feed at what the daemon keeps up with ----
-timeout 120 spherevo replay "$IN/small.mcap" --config "$CFG" --json >"$OUT/speed.log" 2>&1
+# As the service's user: the configuration publishes on iceoryx2, and iceoryx2's
+# first user creates /tmp/iceoryx2 0750, closed to other users.
+timeout 120 runuser -u spherevo -- spherevo replay "$IN/small.mcap" --config "$CFG" --json >"$OUT/speed.log" 2>&1
 FPS=$(tail -n 1 "$OUT/speed.log" | sed -n 's/.*"frame_sets_per_s":\([0-9.]*\).*/\1/p')
 if [ -f /mnt/in/rate ]; then RATE=$(cat /mnt/in/rate); else
     RATE=$(awk -v f="${FPS:-1}" 'BEGIN { r = 0.7 * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
@@ -78,7 +98,7 @@ echo "HIL: spherevo $(prop ActiveState)/$(prop SubState), main pid $(prop MainPI
 timeout 900 runuser -u spherevo -- /usr/local/bin/pose_subscriber spherevo/pose --timeout 600 \
     >"$OUT/subscriber.log" 2>"$OUT/subscriber.err" &
 subscriber=$!
-sleep "$PHASE"
+phase first "$(prop ActiveEnterTimestampMonotonic)"
 
 # ---- 2 watchdog: the test hook hangs the publish path; WatchdogSec fires ----
 n0=$(prop NRestarts)
@@ -91,7 +111,7 @@ else
     echo "HIL: no restart after the hang: $(prop ActiveState)/$(prop Result)"
 fi
 echo "HIL: after the hang: NRestarts=$(prop NRestarts) $(prop ActiveState)/$(prop SubState)"
-sleep "$PHASE"
+phase after-hang "$(prop ActiveEnterTimestampMonotonic)"
 
 # ---- 3 crash: SIGKILL of the main process; Restart=on-failure ----
 n1=$(prop NRestarts)
@@ -104,7 +124,7 @@ else
     echo "HIL: no restart after SIGKILL: $(prop ActiveState)/$(prop Result)"
 fi
 echo "HIL: after SIGKILL: NRestarts=$(prop NRestarts) $(prop ActiveState)/$(prop SubState)"
-sleep "$PHASE"
+phase after-kill "$(prop ActiveEnterTimestampMonotonic)"
 
 # ---- 4 clean stop ----
 event stop

@@ -50,10 +50,9 @@ restarts_above() { [ "$(prop NRestarts)" -gt "$1" ] && [ "$(prop ActiveState)" =
 
 : >"$OUT/events.txt"
 echo "HIL: systemd $(systemctl --version | head -n 1 | cut -d' ' -f2), nproc=$(nproc)"
-# Keep the MAVLink port open for the whole run (the 8250 driver shuts a port
-# down on its last close).
-stty -F /dev/ttyS1 raw -echo 921600 2>/dev/null
-exec 7<>/dev/ttyS1
+# The MAVLink port is not held open here (the busybox guest does): the daemon
+# opens it exclusively (TIOCEXCL), a killed daemon cannot clear that, and while
+# another descriptor keeps the tty open the restarted daemon, not root, gets EBUSY.
 
 # ---- the package as installed ----
 {
@@ -103,7 +102,8 @@ phase first "$(prop ActiveEnterTimestampMonotonic)"
 # ---- 2 watchdog: the test hook hangs the publish path; WatchdogSec fires ----
 n0=$(prop NRestarts)
 event hang
-touch "$HANG_FILE"
+# As the service user: the daemon must be able to remove it (sticky /tmp).
+runuser -u spherevo -- touch "$HANG_FILE"
 if wait_for 60 restarts_above "$n0"; then
     event hang-restarted "$(prop ExecMainStartTimestampMonotonic)"
     event hang-ready "$(prop ActiveEnterTimestampMonotonic)"
@@ -111,12 +111,14 @@ else
     echo "HIL: no restart after the hang: $(prop ActiveState)/$(prop Result)"
 fi
 echo "HIL: after the hang: NRestarts=$(prop NRestarts) $(prop ActiveState)/$(prop SubState)"
+journalctl -u spherevo --no-pager -o short-monotonic >"$OUT/journal-hang.txt" 2>&1
 phase after-hang "$(prop ActiveEnterTimestampMonotonic)"
 
 # ---- 3 crash: SIGKILL of the main process; Restart=on-failure ----
 n1=$(prop NRestarts)
 event kill
-kill -KILL "$(prop MainPID)"
+pid=$(prop MainPID)
+[ "${pid:-0}" -gt 0 ] && kill -KILL "$pid"
 if wait_for 60 restarts_above "$n1"; then
     event kill-restarted "$(prop ExecMainStartTimestampMonotonic)"
     event kill-ready "$(prop ActiveEnterTimestampMonotonic)"
@@ -148,5 +150,4 @@ wait "$subscriber" "$feeder" 2>/dev/null
 journalctl -u spherevo --no-pager -o short-monotonic >"$OUT/journal.txt" 2>&1
 journalctl -u spherevo --no-pager -o json >"$OUT/journal.json" 2>&1
 echo "HIL: journal: $(wc -l <"$OUT/journal.txt") lines"
-exec 7>&-
 echo "HIL: scenarios done"

@@ -8,7 +8,9 @@
 //! the publish path looks for that file at most every [`CHECK_PERIOD`]; once
 //! it exists, the file is removed (so the restarted daemon runs normally) and
 //! the publish thread blocks for good: no pose is published and `WATCHDOG=1`
-//! is no longer sent, as when a stage is stuck.
+//! is no longer sent, as when a stage is stuck. A file the daemon may not
+//! remove (another user's, in sticky `/tmp`) disables the hook instead: create
+//! it as the service's user.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -58,10 +60,19 @@ impl HangHook {
         if !path.exists() {
             return false;
         }
-        if let Err(e) = std::fs::remove_file(path) {
-            tracing::warn!("{ENV}: cannot remove {} ({e})", path.display());
+        // Consumed, or not honoured: a file the daemon cannot remove would
+        // hang every restarted daemon too.
+        match std::fs::remove_file(path) {
+            Ok(()) => true,
+            Err(e) => {
+                tracing::warn!(
+                    "{ENV}: cannot remove {} ({e}): the hook is not triggered",
+                    path.display()
+                );
+                self.path = None;
+                false
+            }
         }
-        true
     }
 
     /// Blocks the calling thread for good (the test hook's hang).
@@ -100,5 +111,16 @@ mod tests {
         assert!(h.triggered(t0 + CHECK_PERIOD));
         assert!(!path.exists(), "the trigger file is consumed");
         assert!(!h.triggered(t0 + CHECK_PERIOD * 3));
+    }
+
+    #[test]
+    fn a_file_it_cannot_remove_disables_the_hook() {
+        // A directory: it exists, and remove_file refuses it.
+        let dir = std::env::temp_dir().join(format!("spherevo-hang-dir-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut h = HangHook::new(Some(dir.clone()));
+        assert!(!h.triggered(Instant::now()));
+        assert!(!h.enabled(), "disabled after the failed removal");
+        std::fs::remove_dir(&dir).unwrap();
     }
 }

@@ -117,7 +117,7 @@ def main():
             f"{ev['kill-ready'] - ev['kill']:.2f} s")
 
     # ---- poses: MAVLink on the host, iceoryx2 in the guest ----
-    vpe, hb, bad = [], 0, 0
+    vpe, hb, bad, ts = [], 0, 0, []
     for line in read_lines(os.path.join(out, "mavlink.jsonl")):
         try:
             m = json.loads(line)
@@ -129,16 +129,25 @@ def main():
             vpe.append(m["usec"] * 1e-6)
         elif m.get("mavpackettype") == "HEARTBEAT" and m.get("_comp") == 197:
             hb += 1
-    sub = []
+        elif m.get("mavpackettype") == "TIMESYNC" and m.get("_comp") == 197 and m.get("tc1") == 0:
+            ts.append(m["ts1"] * 1e-9)  # the daemon's request: its CLOCK_MONOTONIC
+    sub, sub_status = [], []
     for line in read_lines(os.path.join(out, "subscriber.log")):
-        m = re.match(r"^seq \d+ t ([0-9.]+) s", line)
+        m = re.match(r"^seq \d+ t ([0-9.]+) s .* status (0x[0-9a-f]+)", line)
         if m:
             sub.append(float(m.group(1)))
+            sub_status.append((float(m.group(1)), int(m.group(2), 16)))
     check(hb > 0 and bad == 0, f"MAVLink: {len(vpe)} VPE, {hb} HEARTBEAT from component 197, {bad} not finite")
+    # Poses reach MAVLink only once the metric scale is known (README "Scale");
+    # a slow guest may not get there in a phase: the MAVLink link of each life
+    # is then shown by the daemon's TIMESYNC requests, and its poses by iceoryx2.
     for name, lo, hi in windows(ev):
-        nm, ni = count_in(vpe, lo, hi), count_in(sub, lo, hi)
+        nm, ni, nt = count_in(vpe, lo, hi), count_in(sub, lo, hi), count_in(ts, lo, hi)
+        metric = sum(1 for t, st in sub_status if lo is not None and hi is not None and lo <= t < hi and not st & 8)
         span = f"{hi - lo:.0f} s" if lo is not None and hi is not None else "?"
-        check(nm > 0 and ni > 0, f"poses {name} ({span}): pymavlink {nm}, iceoryx2 consumer {ni}")
+        check(ni > 0 and nt > 0 and (nm > 0 or metric == 0),
+              f"{name} ({span}): iceoryx2 consumer {ni} poses ({metric} with a metric scale), "
+              f"pymavlink {nm} VISION_POSITION_ESTIMATE, {nt} TIMESYNC from the daemon")
     say(f"iceoryx2 consumer: one subscriber for the whole run, {len(sub)} poses "
         "(it reconnected to each restarted publisher)")
 

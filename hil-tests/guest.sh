@@ -114,9 +114,14 @@ gpio_scenario() {
     [ -e "/dev/$CHIP" ] && [ -r "$VAL" ] || { echo "HIL: no /dev/$CHIP or $VAL"; return 1; }
     GRATE=$(awk -v r="$RATE" 'BEGIN { printf "%.3f\n", 10 * r }')
     GDUR=${HIL_GPIO_S:-20}
-    awk -v chip="/dev/$CHIP" -v rate="$GRATE" '
+    # The feeder is not triggered by the line (a real camera exposes on the
+    # edge): its frames land anywhere in a pulse's period, so each pulse waits
+    # for them most of a period (deadline_ms), not the free-run 150 ms.
+    GDEAD=$(awk -v r="$GRATE" 'BEGIN { printf "%.1f\n", 900 / r }')
+    awk -v chip="/dev/$CHIP" -v rate="$GRATE" -v dead="$GDEAD" '
         $0 == "mode = \"free-run\"" { print "mode = \"gpio\""; print "chip = \"" chip "\"";
-            print "line = 0"; print "rate_hz = " rate; print "pulse_us = 20000"; next } { print }' \
+            print "line = 0"; print "rate_hz = " rate; print "pulse_us = 20000"; next }
+        /^deadline_ms = / { print "deadline_ms = " dead; next } { print }' \
         "$CFG" >/tmp/gpio.toml
     echo "chip /dev/$CHIP line 0 rate_hz $GRATE value $VAL" >"$OUT/gpio-setup.txt"
     cat "$OUT/gpio-setup.txt"

@@ -111,6 +111,11 @@ def main():
         say(f"watchdog: restarted after {ev['hang-restarted'] - ev['hang']:.2f} s, READY again after "
             f"{ev['hang-ready'] - ev['hang']:.2f} s (RestartSec=2)")
 
+    wd = sum(1 for line in journal if "spherevo.service: Watchdog timeout" in line)
+    stop_kv = read_kv(os.path.join(out, "stop.txt"))
+    say(f"restarts in the run: {' '.join(stop_kv.get('nrestarts', ['?']))} "
+        f"({wd} watchdog timeouts, 1 of them forced by the hook; 1 SIGKILL)")
+
     # ---- SIGKILL ----
     if check("kill-restarted" in ev and "kill-ready" in ev, "restarted by systemd after SIGKILL"):
         say(f"SIGKILL: restarted after {ev['kill-restarted'] - ev['kill']:.2f} s, READY again after "
@@ -161,16 +166,18 @@ def main():
         if e.get("MESSAGE") == "health":
             health.append(e)
     check(len(health) >= 3, f"journalctl -u spherevo: {len(health)} health lines, {len(journal)} lines")
-    say("journal excerpt (journalctl -u spherevo -o short-monotonic):")
-    keep = [l for l in journal if re.search(r"Watchdog|Main process exited|Scheduled restart|Started|Stopp|health", l)]
-    for line in keep[:14]:
-        print(f"    {line}")
-    if health:
-        e = health[len(health) // 2]
-        fields = " ".join(f"{k.lower()}={e[k]}" for k in ("FPS", "POSES", "OK", "INLIERS", "LATENCY_P99_MS",
-                                                           "DROPPED", "RESETS", "IPC") if k in e)
-        say(f"a health line's fields: {fields}")
+    say("journal excerpt (journalctl -u spherevo -o short-monotonic; health fields from -o json):")
+    fields = ("FPS", "POSES", "OK", "SCALE_UNOBSERVED", "INLIERS", "LATENCY_P99_MS", "DROPPED", "RESETS", "IPC")
 
+    def health_text(e):
+        return " ".join(f"{k.lower()}={e['F_' + k]}" for k in fields if "F_" + k in e)
+
+    for e in health[:2] + health[len(health) // 2:len(health) // 2 + 1]:
+        print(f"    [{int(e.get('__MONOTONIC_TIMESTAMP', 0)) * 1e-6:10.3f}] spherevo: health {health_text(e)}")
+    keep = [l for l in journal if re.search(
+        r"Watchdog|Main process exited|Failed with|Scheduled restart|Started|Stopped|Stopping|test hook|stopping", l)]
+    for line in keep[:16]:
+        print(f"    {line}")
     # ---- clean stop ----
     stop = read_kv(os.path.join(out, "stop.txt"))
     took = ev.get("stopped", 0) - ev.get("stop", 0)

@@ -11,7 +11,7 @@ set -u
 OUT=/mnt/out
 IN=/in
 CFG=/etc/spherevo/spherevo.toml
-PHASE_MAX=$(cat /mnt/in/phase 2>/dev/null || echo 150)
+PHASE_MAX=$(cat /mnt/in/phase 2>/dev/null || echo 60)
 TAIL=15
 DEVICES=/dev/video0,/dev/video1,/dev/video2
 HANG_FILE=/tmp/spherevo-hang

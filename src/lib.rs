@@ -17,4 +17,5 @@ pub mod pipeline;
 pub mod publish;
 pub mod service;
 pub mod sim;
+pub mod simd;
 pub mod track;

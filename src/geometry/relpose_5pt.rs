@@ -259,14 +259,22 @@ pub fn essential_5pt(
     b_2: &[Vector3<f64>; 5],
     out: &mut [Matrix3<f64>; MAX_SOLUTIONS],
 ) -> usize {
+    if crate::simd::portable_forced() {
+        return solve::<false>(b_1, b_2, out);
+    }
     #[cfg(target_arch = "x86_64")]
     if fma_available() {
         // SAFETY: the CPU has AVX2 and FMA (checked just above), the only
         // requirement of the target-feature function.
         return unsafe { essential_5pt_fma(b_1, b_2, out) };
     }
-    solve::<false>(b_1, b_2, out)
+    solve::<BASELINE_FMA>(b_1, b_2, out)
 }
+
+/// Whether the target's baseline has fused multiply-add: aarch64 does
+/// (`fmadd`, no run-time check, `mul_add` is one instruction); baseline
+/// x86-64 does not.
+const BASELINE_FMA: bool = cfg!(target_arch = "aarch64");
 
 /// Whether the CPU has AVX2 and FMA. The standard library caches the CPUID
 /// result, so after the first call this is a relaxed atomic load.
@@ -288,8 +296,9 @@ fn essential_5pt_fma(
 }
 
 /// `a * b + c`, fused (one rounding) when `FMA`. Only instantiated with
-/// `FMA = true` inside a function compiled with the `fma` target feature:
-/// elsewhere `mul_add` would be a library call.
+/// `FMA = true` inside a function compiled with the `fma` target feature,
+/// or on aarch64 (where it is baseline): elsewhere `mul_add` would be a
+/// library call.
 #[inline(always)]
 fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
     if FMA {

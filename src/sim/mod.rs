@@ -11,5 +11,7 @@ pub mod flight;
 pub mod hallway;
 pub mod motion;
 pub mod render;
+#[cfg(target_arch = "aarch64")]
+mod render_neon;
 pub mod texture;
 pub mod trajectory;

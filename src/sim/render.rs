@@ -291,10 +291,12 @@ struct CamRays {
 
 /// Per-camera pose for one sub-frame, f32.
 #[derive(Debug, Clone, Copy, Default)]
-struct SubPose {
-    r: [f32; 9],
-    o: [f32; 3],
-    inside: bool,
+pub(super) struct SubPose {
+    /// `R_world_rig`, row-major (the ray bearings are in the rig frame).
+    pub r: [f32; 9],
+    /// Camera centre in the world.
+    pub o: [f32; 3],
+    pub inside: bool,
 }
 
 /// Renders a rig's images of a [`Scene`].
@@ -541,7 +543,8 @@ impl Renderer {
 
     /// Renders rows `row0..` of camera `k` into `buf` (whole rows), with
     /// AVX2 code where the CPU has it (the lane loops then run eight f32 at
-    /// a time instead of four; the same IEEE operations, so the same bytes).
+    /// a time instead of four) and the NEON ray stage on aarch64; the same
+    /// IEEE operations in the same order, so the same bytes.
     fn render_rows(
         &self,
         k: usize,
@@ -550,14 +553,27 @@ impl Renderer {
         poses: &[Isometry3<f64>],
         frame_index: u64,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above), the only
-            // requirement of the target-feature function.
-            unsafe { self.render_rows_avx2(k, row0, buf, poses, frame_index) };
-            return;
+        if !crate::simd::portable_forced() {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above), the only
+                // requirement of the target-feature function.
+                unsafe { self.render_rows_avx2(k, row0, buf, poses, frame_index) };
+                return;
+            }
+            #[cfg(target_arch = "aarch64")]
+            {
+                self.render_rows_lanes::<super::render_neon::NeonRays>(
+                    k,
+                    row0,
+                    buf,
+                    poses,
+                    frame_index,
+                );
+                return;
+            }
         }
-        self.render_rows_lanes(k, row0, buf, poses, frame_index);
+        self.render_rows_lanes::<PortableRays>(k, row0, buf, poses, frame_index);
     }
 
     /// [`Self::render_rows_lanes`] compiled for AVX2.
@@ -571,11 +587,12 @@ impl Renderer {
         poses: &[Isometry3<f64>],
         frame_index: u64,
     ) {
-        self.render_rows_lanes(k, row0, buf, poses, frame_index);
+        self.render_rows_lanes::<PortableRays>(k, row0, buf, poses, frame_index);
     }
 
+    /// The band loop, with ray stage `R`.
     #[inline(always)]
-    fn render_rows_lanes(
+    fn render_rows_lanes<R: RayStage>(
         &self,
         k: usize,
         row0: usize,
@@ -614,7 +631,7 @@ impl Renderer {
             let i0 = start + c * LANES;
             acc.fill(0.0);
             for sp in subs {
-                self.shade_lanes(sp, cam, i0, out.len(), &mut acc);
+                self.shade_lanes::<R>(sp, cam, i0, out.len(), &mut acc);
             }
             let noise: [f32; LANES] = if sigma > 0.0 {
                 let idx: [u32; LANES] = lanes!(u32, 0, |j| mix32(key ^ (i0 + j) as u32)
@@ -640,11 +657,11 @@ impl Renderer {
     }
 
     /// Adds the texture value seen along the rays of pixels `i0..i0 + m`
-    /// (`m <= LANES`) from one sub-frame pose to `acc`. The ray stage works
-    /// on fixed-size lane arrays without branches so that it vectorises;
-    /// the texture lookups are per pixel.
+    /// (`m <= LANES`) from one sub-frame pose to `acc`. The ray stage (`R`)
+    /// works on fixed-size lane arrays without branches so that it
+    /// vectorises; the texture lookups are per pixel.
     #[inline(always)]
-    fn shade_lanes(
+    fn shade_lanes<R: RayStage>(
         &self,
         sp: &SubPose,
         cam: &CamRays,
@@ -660,8 +677,65 @@ impl Renderer {
         for (dst, src) in b.iter_mut().zip([&cam.bx, &cam.by, &cam.bz, &cam.dtheta]) {
             dst.copy_from_slice(&src[i0..i0 + LANES]);
         }
+        let ray = R::rays(sp, &self.half, &b);
+        let face = lanes!(usize, 0, |j| ray.face[j] as usize);
+        let log2s = lanes!(f32, 0.0, |j| self.face_lod[face[j]].0);
+        let tops = lanes!(f32, 0.0, |j| self.face_lod[face[j]].1);
+        let cap = self.opts.max_anisotropy.clamp(1, MAX_ANISOTROPY) as f32;
+        let mut filt = [FootprintFilter::default(); LANES];
+        for j in 0..LANES {
+            filt[j] = footprint_filter(
+                ray.minor[j],
+                ray.major[j],
+                ray.du[j],
+                ray.dv[j],
+                cap,
+                log2s[j],
+                tops[j],
+            );
+        }
+        let tex: [&Texture; LANES] = std::array::from_fn(|j| self.scene.faces[face[j]].as_ref());
+        let s = sample_filtered_lanes(&tex, &ray.u, &ray.v, &filt);
+        for j in 0..m {
+            acc[j] += s[j];
+        }
+    }
+}
+
+/// What the ray stage gives the texture stage for `LANES` pixels: where each
+/// ray leaves the box (face, surface coordinates) and its footprint there.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct RayLanes {
+    /// Face index, `2 axis + positive` (see [`face_index`]).
+    pub face: [u32; LANES],
+    /// Surface coordinates on that face, metres from its corner.
+    pub u: [f32; LANES],
+    pub v: [f32; LANES],
+    /// Ray direction components along the face's surface axes.
+    pub du: [f32; LANES],
+    pub dv: [f32; LANES],
+    /// Footprint axes (metres): across the ray, and stretched by obliquity.
+    pub minor: [f32; LANES],
+    pub major: [f32; LANES],
+}
+
+/// One implementation of the ray stage (the portable lane code, or NEON
+/// intrinsics on aarch64); all give the same bits.
+pub(super) trait RayStage {
+    /// The rays of bearings `b = [bx, by, bz, dtheta]` (rig frame, unit;
+    /// pixel angle) from sub-frame pose `sp` to the walls of a box of half
+    /// extents `half`. `sp` must be inside the box.
+    fn rays(sp: &SubPose, half: &[f32; 3], b: &[[f32; LANES]; 4]) -> RayLanes;
+}
+
+/// The ray stage as fixed-size lane arrays that LLVM vectorises.
+pub(super) struct PortableRays;
+
+impl RayStage for PortableRays {
+    #[inline(always)]
+    fn rays(sp: &SubPose, half: &[f32; 3], b: &[[f32; LANES]; 4]) -> RayLanes {
         let [bx, by, bz, dth] = b.map(F8);
-        let (r, o, h) = (&sp.r, &sp.o, &self.half);
+        let (r, o, h) = (&sp.r, &sp.o, half);
         let sp8 = F8::splat;
         let dx = sp8(r[0]) * bx + sp8(r[1]) * by + sp8(r[2]) * bz;
         let dy = sp8(r[3]) * bx + sp8(r[4]) * by + sp8(r[5]) * bz;
@@ -684,31 +758,24 @@ impl Renderer {
         // Surface axes: x faces (z, y), y faces (x, z), z faces (x, y).
         let x_face = !(y_first | z_first);
         let y_face = y_first & !z_first;
-        let u = F8::select(x_face, pz + sp8(h[2]), px + sp8(h[0])).0;
-        let v = F8::select(y_face, pz + sp8(h[2]), py + sp8(h[1])).0;
-        let du = F8::select(x_face, dz, dx).0;
-        let dv = F8::select(y_face, dz, dy).0;
         let positive = (x_face & px_) | (y_face & py_) | (z_first & pz_);
-        let minor = (t * dth).0;
-        let major = (t * dth * inv.min(sp8(1e4))).0;
-        // face = 2 axis + positive
-        let face = lanes!(usize, 0, |j| {
-            ((y_face.0[j] & 2) | (z_first.0[j] & 4) | (positive.0[j] & 1)) as usize
-        });
-        let log2s = lanes!(f32, 0.0, |j| self.face_lod[face[j]].0);
-        let tops = lanes!(f32, 0.0, |j| self.face_lod[face[j]].1);
-        let cap = self.opts.max_anisotropy.clamp(1, MAX_ANISOTROPY) as f32;
-        let mut filt = [FootprintFilter::default(); LANES];
-        for j in 0..LANES {
-            filt[j] = footprint_filter(minor[j], major[j], du[j], dv[j], cap, log2s[j], tops[j]);
-        }
-        let tex: [&Texture; LANES] = std::array::from_fn(|j| self.scene.faces[face[j]].as_ref());
-        let s = sample_filtered_lanes(&tex, &u, &v, &filt);
-        for j in 0..m {
-            acc[j] += s[j];
+        RayLanes {
+            // face = 2 axis + positive
+            face: lanes!(u32, 0, |j| (y_face.0[j] & 2)
+                | (z_first.0[j] & 4)
+                | (positive.0[j] & 1)),
+            u: F8::select(x_face, pz + sp8(h[2]), px + sp8(h[0])).0,
+            v: F8::select(y_face, pz + sp8(h[2]), py + sp8(h[1])).0,
+            du: F8::select(x_face, dz, dx).0,
+            dv: F8::select(y_face, dz, dy).0,
+            minor: (t * dth).0,
+            major: (t * dth * inv.min(sp8(MAX_OBLIQUITY))).0,
         }
     }
 }
+
+/// Cap on the footprint's stretch `1 / |cos|` at grazing incidence.
+pub(super) const MAX_OBLIQUITY: f32 = 1e4;
 
 /// Eight f32 lanes; element-wise loops that LLVM turns into SIMD.
 #[derive(Debug, Clone, Copy)]
@@ -1042,7 +1109,7 @@ mod tests {
             r.render_blurred(&poses, 3, &mut a);
             for (k, img) in a.iter().enumerate() {
                 let mut b = vec![0u8; img.len()];
-                r.render_rows_lanes(k, 0, &mut b, &poses, 3);
+                r.render_rows_lanes::<PortableRays>(k, 0, &mut b, &poses, 3);
                 assert!(*img == b, "t {t} cam {k}");
             }
         }

@@ -58,8 +58,9 @@
 //! instruction instead of SSE's four, and the same IEEE operations in the
 //! same order (no fused multiply-add), so the images are the same bytes on
 //! every CPU. On aarch64 the ray stage is written with NEON intrinsics
-//! (`render_neon`, two four-lane halves; NEON is baseline there, and the
-//! texture stage is the lane code, which LLVM vectorises to NEON itself). All of it is f32; the ground-truth functions below use f64.
+//! (`render_neon`, two four-lane halves; NEON is baseline there) and the
+//! texture stage is the lane code, which LLVM vectorises to NEON itself.
+//! All of it is f32; the ground-truth functions below use f64.
 //! The cost is ~195 instructions per pixel (callgrind, AVX2); the built-in
 //! flight's 300 frame sets are 276 M pixels (`examples/render_time.rs`
 //! times them).

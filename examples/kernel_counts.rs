@@ -100,7 +100,10 @@ fn klt(n: u64) -> Result<f64, String> {
             .map_err(|e| e.to_string())?;
         klt.track(&prev, &curr, &pts, None, &mut out)
             .map_err(|e| e.to_string())?;
-        sum += out.iter().map(|r| f64::from(r.pos[0] + r.pos[1])).sum::<f64>();
+        sum += out
+            .iter()
+            .map(|r| f64::from(r.pos[0] + r.pos[1]))
+            .sum::<f64>();
     }
     Ok(sum)
 }

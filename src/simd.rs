@@ -32,8 +32,7 @@ pub fn active_path() -> &'static str {
         return "portable";
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    {
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         return "avx2+fma";
     }
     #[cfg(target_arch = "aarch64")]
@@ -57,7 +56,8 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         assert_eq!(
             active_path() == "avx2+fma",
-            std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
         );
     }
 }

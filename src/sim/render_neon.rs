@@ -47,73 +47,84 @@ impl RayStage for NeonRays {
 /// Four lanes of `b` starting at lane `k` into the same lanes of `out`.
 #[inline(always)]
 fn rays4(sp: &SubPose, h: &[f32; 3], b: &[[f32; LANES]; 4], k: usize, out: &mut RayLanes) {
-    let (r, o) = (&sp.r, &sp.o);
-    let ld = |a: &[f32; LANES]| -> float32x4_t {
-        let lane: &[f32; H] = a[k..k + H].try_into().expect("four lanes");
-        // SAFETY: `lane` is four readable f32.
-        unsafe { vld1q_f32(lane.as_ptr()) }
-    };
-    let (bx, by, bz, dth) = (ld(&b[0]), ld(&b[1]), ld(&b[2]), ld(&b[3]));
-    let s = vdupq_n_f32;
-    let (add, mul) = (vaddq_f32, vmulq_f32);
-    let rot = |i: usize| add(add(mul(s(r[i]), bx), mul(s(r[i + 1]), by)), mul(s(r[i + 2]), bz));
-    let (dx, dy, dz) = (rot(0), rot(3), rot(6));
-    let (ax, ay, az) = (vabsq_f32(dx), vabsq_f32(dy), vabsq_f32(dz));
-    let zero = s(0.0);
-    // Distance to the plane ahead along each axis (>= 0 from inside).
-    let (px_, py_, pz_) = (vcgtq_f32(dx, zero), vcgtq_f32(dy, zero), vcgtq_f32(dz, zero));
-    let ahead = |m: uint32x4_t, a: usize| vbslq_f32(m, s(h[a] - o[a]), s(h[a] + o[a]));
-    let (nx, ny, nz) = (ahead(px_, 0), ahead(py_, 1), ahead(pz_, 2));
-    // Exit axis: smallest n_a / |d_a|, compared without dividing.
-    let y_first = vcltq_f32(mul(ny, ax), mul(nx, ay));
-    let n1 = vbslq_f32(y_first, ny, nx);
-    let a1 = vbslq_f32(y_first, ay, ax);
-    let z_first = vcltq_f32(mul(nz, a1), mul(n1, az));
-    let ns = vbslq_f32(z_first, nz, n1);
-    let inv = vdivq_f32(s(1.0), vbslq_f32(z_first, az, a1));
-    let t = mul(ns, inv);
-    let (px, py, pz) = (
-        add(s(o[0]), mul(t, dx)),
-        add(s(o[1]), mul(t, dy)),
-        add(s(o[2]), mul(t, dz)),
-    );
-    // Surface axes: x faces (z, y), y faces (x, z), z faces (x, y).
-    let x_face = vmvnq_u32(vorrq_u32(y_first, z_first));
-    let y_face = vbicq_u32(y_first, z_first);
-    let positive = vorrq_u32(
-        vorrq_u32(vandq_u32(x_face, px_), vandq_u32(y_face, py_)),
-        vandq_u32(z_first, pz_),
-    );
-    // face = 2 axis + positive
-    let face = vorrq_u32(
-        vorrq_u32(
-            vandq_u32(y_face, vdupq_n_u32(2)),
-            vandq_u32(z_first, vdupq_n_u32(4)),
-        ),
-        vandq_u32(positive, vdupq_n_u32(1)),
-    );
-    let u = vbslq_f32(x_face, add(pz, s(h[2])), add(px, s(h[0])));
-    let v = vbslq_f32(y_face, add(pz, s(h[2])), add(py, s(h[1])));
-    let du = vbslq_f32(x_face, dz, dx);
-    let dv = vbslq_f32(y_face, dz, dy);
-    let minor = mul(t, dth);
-    // `min` as the portable code has it: `cap < inv ? cap : inv` (NaN stays).
-    let cap = s(MAX_OBLIQUITY);
-    let major = mul(minor, vbslq_f32(vcltq_f32(cap, inv), cap, inv));
-    let st = |dst: &mut [f32; LANES], x: float32x4_t| {
-        let lane: &mut [f32; H] = (&mut dst[k..k + H]).try_into().expect("four lanes");
-        // SAFETY: `lane` is four writable f32.
-        unsafe { vst1q_f32(lane.as_mut_ptr(), x) }
-    };
-    st(&mut out.u, u);
-    st(&mut out.v, v);
-    st(&mut out.du, du);
-    st(&mut out.dv, dv);
-    st(&mut out.minor, minor);
-    st(&mut out.major, major);
-    let lane: &mut [u32; H] = (&mut out.face[k..k + H]).try_into().expect("four lanes");
-    // SAFETY: `lane` is four writable u32.
-    unsafe { vst1q_u32(lane.as_mut_ptr(), face) }
+    // SAFETY: NEON is part of the aarch64 base ISA (every CPU this target
+    // runs on has it), the only requirement of the intrinsics; the loads and
+    // stores are of four lanes inside fixed-size arrays (`lane` above each).
+    unsafe {
+        let (r, o) = (&sp.r, &sp.o);
+        let ld = |a: &[f32; LANES]| -> float32x4_t {
+            let lane: &[f32; H] = a[k..k + H].try_into().expect("four lanes");
+            vld1q_f32(lane.as_ptr())
+        };
+        let (bx, by, bz, dth) = (ld(&b[0]), ld(&b[1]), ld(&b[2]), ld(&b[3]));
+        let s = vdupq_n_f32;
+        let (add, mul) = (vaddq_f32, vmulq_f32);
+        let rot = |i: usize| {
+            add(
+                add(mul(s(r[i]), bx), mul(s(r[i + 1]), by)),
+                mul(s(r[i + 2]), bz),
+            )
+        };
+        let (dx, dy, dz) = (rot(0), rot(3), rot(6));
+        let (ax, ay, az) = (vabsq_f32(dx), vabsq_f32(dy), vabsq_f32(dz));
+        let zero = s(0.0);
+        // Distance to the plane ahead along each axis (>= 0 from inside).
+        let (px_, py_, pz_) = (
+            vcgtq_f32(dx, zero),
+            vcgtq_f32(dy, zero),
+            vcgtq_f32(dz, zero),
+        );
+        let ahead = |m: uint32x4_t, a: usize| vbslq_f32(m, s(h[a] - o[a]), s(h[a] + o[a]));
+        let (nx, ny, nz) = (ahead(px_, 0), ahead(py_, 1), ahead(pz_, 2));
+        // Exit axis: smallest n_a / |d_a|, compared without dividing.
+        let y_first = vcltq_f32(mul(ny, ax), mul(nx, ay));
+        let n1 = vbslq_f32(y_first, ny, nx);
+        let a1 = vbslq_f32(y_first, ay, ax);
+        let z_first = vcltq_f32(mul(nz, a1), mul(n1, az));
+        let ns = vbslq_f32(z_first, nz, n1);
+        let inv = vdivq_f32(s(1.0), vbslq_f32(z_first, az, a1));
+        let t = mul(ns, inv);
+        let (px, py, pz) = (
+            add(s(o[0]), mul(t, dx)),
+            add(s(o[1]), mul(t, dy)),
+            add(s(o[2]), mul(t, dz)),
+        );
+        // Surface axes: x faces (z, y), y faces (x, z), z faces (x, y).
+        let x_face = vmvnq_u32(vorrq_u32(y_first, z_first));
+        let y_face = vbicq_u32(y_first, z_first);
+        let positive = vorrq_u32(
+            vorrq_u32(vandq_u32(x_face, px_), vandq_u32(y_face, py_)),
+            vandq_u32(z_first, pz_),
+        );
+        // face = 2 axis + positive
+        let face = vorrq_u32(
+            vorrq_u32(
+                vandq_u32(y_face, vdupq_n_u32(2)),
+                vandq_u32(z_first, vdupq_n_u32(4)),
+            ),
+            vandq_u32(positive, vdupq_n_u32(1)),
+        );
+        let u = vbslq_f32(x_face, add(pz, s(h[2])), add(px, s(h[0])));
+        let v = vbslq_f32(y_face, add(pz, s(h[2])), add(py, s(h[1])));
+        let du = vbslq_f32(x_face, dz, dx);
+        let dv = vbslq_f32(y_face, dz, dy);
+        let minor = mul(t, dth);
+        // `min` as the portable code has it: `cap < inv ? cap : inv` (NaN stays).
+        let cap = s(MAX_OBLIQUITY);
+        let major = mul(minor, vbslq_f32(vcltq_f32(cap, inv), cap, inv));
+        let st = |dst: &mut [f32; LANES], x: float32x4_t| {
+            let lane: &mut [f32; H] = (&mut dst[k..k + H]).try_into().expect("four lanes");
+            vst1q_f32(lane.as_mut_ptr(), x)
+        };
+        st(&mut out.u, u);
+        st(&mut out.v, v);
+        st(&mut out.du, du);
+        st(&mut out.dv, dv);
+        st(&mut out.minor, minor);
+        st(&mut out.major, major);
+        let lane: &mut [u32; H] = (&mut out.face[k..k + H]).try_into().expect("four lanes");
+        vst1q_u32(lane.as_mut_ptr(), face)
+    }
 }
 
 #[cfg(test)]

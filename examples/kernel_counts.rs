@@ -16,6 +16,13 @@
 //!
 //! Prints the path taken and a checksum of the results, so that a run can be
 //! compared with another (the paths compute the same thing).
+//!
+//! Measured (qemu-aarch64 7.2, Rust 1.95, aarch64 instructions per call):
+//! five-point 21,519 portable / 18,220 with `fmadd` (0.85x); KLT frame
+//! 16.68 M on both (the tracker has one path: LLVM vectorises its loops to
+//! NEON itself); render band 83.77 M portable / 83.48 M with the NEON ray
+//! stage (272 / 271 per pixel: the ray stage's lane code was NEON already,
+//! and the texture filter, the same code on both paths, dominates).
 
 use std::hint::black_box;
 use std::process::ExitCode;

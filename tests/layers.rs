@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 /// Bottom first; a module may import the modules of the layers before its own.
 const LAYERS: &[&[&str]] = &[
+    &["simd"],
     &["geometry", "track"],
     &["rig_file", "stream"],
     &["sim", "bag", "camera", "publish"],

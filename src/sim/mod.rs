@@ -11,6 +11,8 @@ pub mod flight;
 pub mod hallway;
 pub mod motion;
 pub mod render;
+#[cfg(target_arch = "aarch64")]
+mod render_neon;
 pub mod sources;
 pub mod texture;
 pub mod trajectory;

@@ -6,10 +6,9 @@
 //! figures of `replay --json`, the rigid ATE checked against evo's.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 mod common;
-use common::{ok, refused, spherevo, temp_dir};
+use common::{evo_ape_rmse, ok, refused, spherevo, temp_dir};
 
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -263,24 +262,7 @@ fn aggressive_flight_replays_with_the_metric_error_figures() {
     );
 
     // evo's SE(3) alignment (-a, no -s) scores the same files alike.
-    let evo = Command::new("evo_ape")
-        .args(["tum"])
-        .arg(&gt)
-        .arg(&est)
-        .args(["-a", "--no_warnings"])
-        .output()
-        .expect("evo_ape not found: `pip install evo` (.ci/run installs it)");
-    let text = String::from_utf8_lossy(&evo.stdout);
-    assert!(
-        evo.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&evo.stderr)
-    );
-    let evo_rmse: f64 = text
-        .lines()
-        .find_map(|l| l.trim().strip_prefix("rmse"))
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no rmse in evo's output: {text}"));
+    let evo_rmse = evo_ape_rmse(&gt, &est, "-a");
     let len = j["path_length_m"].as_f64().unwrap();
     let evo_percent = 100.0 * evo_rmse / len;
     let ours = j["ate_se3_percent"].as_f64().unwrap();

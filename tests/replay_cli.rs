@@ -5,10 +5,9 @@
 //! damaged bag is salvaged, see tests/bag_salvage.rs).
 
 use std::path::Path;
-use std::process::Command;
 
 mod common;
-use common::{ok, refused, spherevo, temp_dir};
+use common::{evo_ape_rmse, ok, refused, spherevo, temp_dir};
 
 use prost::Message;
 use spherevo::bag::proto::{self, RawImage};
@@ -88,24 +87,7 @@ fn sim_bag_replays_with_json_tum_and_plot() {
 
     // evo (PyPI, as installed by .ci/run) scores the same TUM files with the
     // same 7-DoF alignment: its RMSE agrees with ours.
-    let evo = Command::new("evo_ape")
-        .args(["tum"])
-        .arg(&gt)
-        .arg(&est)
-        .args(["-as", "--no_warnings"])
-        .output()
-        .expect("evo_ape not found: `pip install evo` (.ci/run installs it)");
-    let text = String::from_utf8_lossy(&evo.stdout);
-    assert!(
-        evo.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&evo.stderr)
-    );
-    let evo_rmse: f64 = text
-        .lines()
-        .find_map(|l| l.trim().strip_prefix("rmse"))
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no rmse in evo's output: {text}"));
+    let evo_rmse = evo_ape_rmse(&gt, &est, "-as");
     let ours = j["ate_rmse_m"].as_f64().unwrap();
     assert!(
         (evo_rmse - ours).abs() <= 0.02 * ours,

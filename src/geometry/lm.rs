@@ -34,6 +34,8 @@
 //! whether a non-finite step ends the run or counts as a rejection
 //! ([`LmSettings::non_finite`]).
 
+use nalgebra::{SMatrix, SVector};
+
 /// Outcome of [`LmProblem::solve_damped`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StepSolve {
@@ -110,6 +112,30 @@ pub struct LmReport {
     pub tries: u32,
     pub accepted: u32,
     pub stop: LmStop,
+}
+
+/// The damped step of a small dense problem: solves
+/// `(H + lambda max(H_kk, rel_floor) + abs_floor) delta = -g` by Cholesky
+/// (module doc, step 1; the floors are the problem's). The central and the
+/// generalized refinements share it.
+pub fn dense_damped_step<const N: usize>(
+    h: &SMatrix<f64, N, N>,
+    g: &SVector<f64, N>,
+    lambda: f64,
+    rel_floor: f64,
+    abs_floor: f64,
+) -> Result<SVector<f64, N>, StepSolve> {
+    let mut a = *h;
+    for k in 0..N {
+        a[(k, k)] += lambda * h[(k, k)].max(rel_floor) + abs_floor;
+    }
+    let chol = a.cholesky().ok_or(StepSolve::Singular)?;
+    let delta = -chol.solve(g);
+    if delta.iter().all(|v| v.is_finite()) {
+        Ok(delta)
+    } else {
+        Err(StepSolve::NonFinite)
+    }
 }
 
 /// Runs Levenberg-Marquardt on `problem` (module doc).

@@ -616,19 +616,13 @@ struct CentralLm<'a> {
 impl LmProblem for CentralLm<'_> {
     /// Marquardt damping `lambda max(H_kk, 1e-12) + 1e-18` on the diagonal.
     fn solve_damped(&mut self, lambda: f64) -> StepSolve {
-        let mut a = self.cur.h;
-        for k in 0..5 {
-            a[(k, k)] += lambda * self.cur.h[(k, k)].max(1e-12) + 1e-18;
+        match lm::dense_damped_step(&self.cur.h, &self.cur.g, lambda, 1e-12, 1e-18) {
+            Ok(delta) => {
+                self.delta = delta;
+                StepSolve::Solved
+            }
+            Err(e) => e,
         }
-        let Some(chol) = a.cholesky() else {
-            return StepSolve::Singular;
-        };
-        let delta = -chol.solve(&self.cur.g);
-        if !delta.iter().all(|v| v.is_finite()) {
-            return StepSolve::NonFinite;
-        }
-        self.delta = delta;
-        StepSolve::Solved
     }
 
     /// Accepted when the robust cost falls with at least 5 correspondences

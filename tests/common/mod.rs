@@ -2,7 +2,7 @@
 //! per-process temp folder, and the success / refusal checks on its output.
 #![allow(dead_code)] // each test binary uses its own subset
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 /// The `spherevo` binary built for these tests.
@@ -35,4 +35,27 @@ pub fn refused(out: &Output, what: &str) -> String {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(stderr.contains(what), "expected `{what}` in: {stderr}");
     stderr
+}
+
+/// The RMSE evo (PyPI, installed by the test command) gives `est`
+/// against `gt`: `align` is evo's alignment flag (`-a` rigid, `-as` with
+/// scale).
+pub fn evo_ape_rmse(gt: &Path, est: &Path, align: &str) -> f64 {
+    let evo = Command::new("evo_ape")
+        .args(["tum"])
+        .arg(gt)
+        .arg(est)
+        .args([align, "--no_warnings"])
+        .output()
+        .expect("evo_ape not found: `pip install evo` (scripts/test installs it)");
+    let text = String::from_utf8_lossy(&evo.stdout);
+    assert!(
+        evo.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&evo.stderr)
+    );
+    text.lines()
+        .find_map(|l| l.trim().strip_prefix("rmse"))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no rmse in evo's output: {text}"))
 }

@@ -113,6 +113,7 @@ impl FrameSource for BlackCamera {
                 .map(|&(w, h)| GrayImage::new(w, h))
                 .collect(),
             ground_truth: None,
+            imu: Vec::new(),
         };
         self.n += 1;
         Some(Ok(fs))

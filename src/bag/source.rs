@@ -113,6 +113,7 @@ impl FrameSource for BagSource {
             timestamp_ns: record.timestamp_ns,
             images: record.images,
             ground_truth: record.ground_truth,
+            imu: Vec::new(),
         }))
     }
 }

@@ -295,6 +295,7 @@ impl Assembler {
                 timestamp_ns,
                 images,
                 ground_truth: None,
+                imu: Vec::new(),
             });
         }
     }

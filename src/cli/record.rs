@@ -51,6 +51,7 @@ pub fn run(args: &RecordArgs) -> Result<serde_json::Value, CliError> {
     let cfg = Config::load(&args.config)?;
     let rig = RigConfig {
         cameras: cfg.cameras.clone(),
+        imu: None,
     };
     let mut writer = BagWriter::create(&args.out, &rig)?;
     let mut source = CameraSource::start(

@@ -723,6 +723,7 @@ mod tests {
                     .map(|c| GrayImage::new(c.model.width as usize, c.model.height as usize))
                     .collect(),
                 ground_truth: Some(Isometry3::translation(0.0, 0.0, i as f64 * 0.04)),
+                imu: Vec::new(),
             })
             .collect()
     }

@@ -108,12 +108,35 @@ fn default_fps() -> f64 {
     30.0
 }
 
-/// A rig file: its cameras only.
+/// Where the IMU sits in the rig: the optional `[imu]` block of a rig file
+/// (frames and clock: `crate::stream::imu`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImuMount {
+    /// `R_rig_imu`, row-major: maps IMU-frame vectors into the rig frame.
+    pub rotation_rig_imu: [[f64; 3]; 3],
+    /// Camera-IMU time offset `d`, milliseconds: a sample stamped `t` was
+    /// taken at camera time `t + d`.
+    #[serde(default)]
+    pub time_offset_ms: f64,
+}
+
+impl ImuMount {
+    /// `R_rig_imu` as a rotation (validated by [`RigConfig::from_toml_str`]).
+    pub fn r_rig_imu(&self) -> Rotation3<f64> {
+        Rotation3::from_matrix_unchecked(matrix_from_rows(&self.rotation_rig_imu))
+    }
+}
+
+/// A rig file: its cameras, and where the IMU sits if there is one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RigConfig {
     #[serde(rename = "cameras")]
     pub cameras: Vec<CameraConfig>,
+    /// The `[imu]` block; `None` when the rig file has none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imu: Option<ImuMount>,
 }
 
 /// Parses TOML text into `T`, reporting the key path of any error.
@@ -163,6 +186,9 @@ impl RigConfig {
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ConfigError> {
         let rig: RigConfig = parse_toml(text, file)?;
         validate_cameras(&rig.cameras, file)?;
+        if let Some(imu) = &rig.imu {
+            validate_imu(imu, file)?;
+        }
         Ok(rig)
     }
 
@@ -287,6 +313,30 @@ pub fn validate_cameras(cameras: &[CameraConfig], file: &Path) -> Result<(), Con
     Ok(())
 }
 
+/// Checks the `[imu]` block: a proper rotation and a finite offset under 1 s.
+pub fn validate_imu(imu: &ImuMount, file: &Path) -> Result<(), ConfigError> {
+    let err = |key: &str, message: &str| ConfigError {
+        file: file.to_path_buf(),
+        key: key.to_string(),
+        message: message.to_string(),
+    };
+    let m = matrix_from_rows(&imu.rotation_rig_imu);
+    let orth = (m.transpose() * m - Matrix3::identity()).abs().max();
+    if !m.iter().all(|v| v.is_finite()) || orth > 1e-6 || (m.determinant() - 1.0).abs() > 1e-6 {
+        return Err(err(
+            "imu.rotation_rig_imu",
+            "expected a proper rotation matrix (3 rows, orthonormal within 1e-6, determinant +1)",
+        ));
+    }
+    if !(imu.time_offset_ms.is_finite() && imu.time_offset_ms.abs() < 1000.0) {
+        return Err(err(
+            "imu.time_offset_ms",
+            "expected a finite offset under 1000 ms",
+        ));
+    }
+    Ok(())
+}
+
 fn matrix_from_rows(rows: &[[f64; 3]; 3]) -> Matrix3<f64> {
     Matrix3::from_fn(|r, c| rows[r][c])
 }
@@ -330,6 +380,7 @@ impl Rig {
 pub fn rig_to_toml(cameras: &[CameraConfig]) -> String {
     RigConfig {
         cameras: cameras.to_vec(),
+        imu: None,
     }
     .to_toml_string()
 }

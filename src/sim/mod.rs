@@ -9,6 +9,7 @@
 pub mod aggressive;
 pub mod flight;
 pub mod hallway;
+pub mod imu;
 pub mod motion;
 pub mod render;
 #[cfg(target_arch = "aarch64")]

@@ -443,6 +443,7 @@ impl FrameSource for RotatingSky {
                 .map(|k| self.render(k, n))
                 .collect(),
             ground_truth: Some(self.pose(n)),
+            imu: Vec::new(),
         }))
     }
 
@@ -574,6 +575,7 @@ impl RenderedSource {
             timestamp_ns: (t_s * 1e9).round() as u64,
             images,
             ground_truth: Some(pose),
+            imu: Vec::new(),
         }
     }
 }
@@ -639,6 +641,7 @@ mod tests {
             timestamp_ns: 0,
             images: vec![],
             ground_truth: None,
+            imu: Vec::new(),
         };
         let mut src = MemorySource::new(vec![f.clone(), f.clone(), f]).with_error_at(1, "boom");
         assert!(matches!(src.next_frame_set(), Some(Ok(_))));

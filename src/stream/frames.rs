@@ -4,6 +4,7 @@
 
 use nalgebra::Isometry3;
 
+use crate::stream::imu::ImuSample;
 use crate::track::GrayImage;
 
 /// Largest number of cameras in a rig (as `config` validates).
@@ -24,6 +25,10 @@ pub struct FrameSet {
     pub images: Vec<GrayImage>,
     /// `T_world_rig` in the source's world (simulation, motion capture).
     pub ground_truth: Option<Isometry3<f64>>,
+    /// IMU samples taken since the previous frame set, oldest first:
+    /// timestamps in `(previous timestamp_ns, timestamp_ns]`. Empty when
+    /// the source has no IMU (the pipeline then runs on vision alone).
+    pub imu: Vec<ImuSample>,
 }
 
 /// Why a source could not deliver a frame set.

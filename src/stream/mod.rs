@@ -1,5 +1,5 @@
 //! What flows between the modules: frame sets in ([`FrameSet`],
-//! [`FrameSource`]), tracked features between the stages
+//! [`FrameSource`], with the IMU samples between them, [`ImuSample`]), tracked features between the stages
 //! ([`CameraFeatures`]), poses out ([`PoseEstimate`], [`PoseSink`]), and
 //! their time base ([`monotonic_ns`]).
 //!
@@ -11,9 +11,11 @@
 pub mod clock;
 pub mod features;
 pub mod frames;
+pub mod imu;
 pub mod poses;
 
 pub use clock::monotonic_ns;
 pub use features::{CameraFeatures, TrackedBearing};
 pub use frames::{FrameSet, FrameSource, SourceError, MAX_CAMERAS};
+pub use imu::ImuSample;
 pub use poses::{PoseEstimate, PoseSink, PoseStatus, SinkError, VecSink};

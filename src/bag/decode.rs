@@ -1,4 +1,4 @@
-//! Decoding of one message into an image or a ground-truth pose, with the
+//! Decoding of one message into an image, a ground-truth pose or an IMU sample, with the
 //! checks that name what is wrong with it (errors as text, wrapped by the
 //! caller with the bag, topic and message index).
 
@@ -8,6 +8,7 @@ use prost::Message as _;
 use super::proto::{self, PoseInFrame, RawImage};
 use super::reader::{CameraSpec, Role};
 use super::{MONO8, WORLD_FRAME};
+use crate::stream::ImuSample;
 use crate::track::image::GrayImage;
 
 /// Tolerance on the norm of a ground-truth quaternion.
@@ -17,6 +18,7 @@ const QUATERNION_NORM_TOL: f64 = 1e-3;
 pub(super) enum Decoded {
     Image(GrayImage),
     Pose(Isometry3<f64>),
+    Imu(ImuSample),
 }
 
 /// Checks a message's own timestamp against its log time.
@@ -37,6 +39,7 @@ pub(super) fn decode(
     match role {
         Role::Camera(i) => decode_image(&cameras[i], log_time, data).map(Decoded::Image),
         Role::GroundTruth => decode_pose(log_time, data).map(Decoded::Pose),
+        Role::Imu => super::ros2_imu::decode_imu(data, log_time).map(Decoded::Imu),
     }
 }
 

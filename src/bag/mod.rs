@@ -25,13 +25,16 @@
 //! |---|---|---|
 //! | `/cam{i}/image` | `foxglove.RawImage` | mono8, `frame_id` = camera `i`'s name, `step >= width`, `data.len() == step * height` |
 //! | `/rig/ground_truth` | `foxglove.PoseInFrame` | simulated bags only: `T_world_rig`, `frame_id = "world"` |
+//! | `/imu` | `sensor_msgs/msg/Imu` (`ros2msg` schema, `cdr` messages) | optional: one gyro + accelerometer sample per message, logged at its `header.stamp` ([`ros2_imu`]) |
 //! | attachment `rig.toml` | `application/toml` | the [`RigConfig`](crate::rig_file::RigConfig) of the cameras above |
 //!
-//! Camera `i` is the `i`-th `[[cameras]]` block of `rig.toml`. Every message of
+//! Camera `i` is the `i`-th `[[cameras]]` block of `rig.toml` (with an `[imu]`
+//! block giving `R_rig_imu` when the bag has an IMU). Every message of
 //! one frame set has the same log time, which is also the message's own
 //! `timestamp`: the mid-exposure time of the set in nanoseconds
 //! (`CLOCK_MONOTONIC` on the vehicle, simulated time in `sim`). Chunks are
-//! zstd-compressed.
+//! zstd-compressed. IMU messages have their own log times; the reader gives
+//! each frame set the samples stamped in `(previous set, this set]`.
 //!
 //! # Errors
 //! Every [`BagError`] names the bag file and, where there is one, the record
@@ -48,6 +51,7 @@ mod decode;
 mod error;
 pub mod proto;
 mod reader;
+pub mod ros2_imu;
 mod scan;
 pub mod source;
 mod stream;
@@ -57,7 +61,8 @@ pub use error::BagError;
 pub use reader::{BagReader, FrameSetRecord, Recovery, SalvageNote};
 pub use source::BagSource;
 pub use stream::FrameSets;
-pub use writer::BagWriter;
+pub use ros2_imu::{ImuCovariance, IMU_TOPIC};
+pub use writer::{BagChannels, BagWriter};
 
 /// Topic of camera `i`'s images.
 pub fn image_topic(camera: usize) -> String {

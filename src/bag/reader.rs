@@ -12,7 +12,8 @@
 //! checked against the file's size before it is used. The channels are then
 //! checked against the rig: `/cam{i}/image` for every camera `i`, no more,
 //! with the `foxglove.RawImage` protobuf schema (field numbers and types
-//! verified, see [`proto::check_schema`]).
+//! verified, see [`proto::check_schema`]), and `/imu`, if present, with the
+//! `sensor_msgs/msg/Imu` `ros2msg` schema and `cdr` messages.
 //!
 //! Iterating streams the chunks in log-time order of their first message, one
 //! chunk at a time through `mcap`'s sans-io `LinearReader` (which decompresses
@@ -55,8 +56,10 @@ use nalgebra::Isometry3;
 use super::scan::{indexed_log_times, scan, ChunkEntry, Scan};
 use super::stream::{read_chunk_records, FrameSets};
 use super::writer::rig_attachment_path;
+use super::ros2_imu::{CDR, IMU_SCHEMA, IMU_TOPIC, ROS2MSG};
 use super::{crc32, image_topic, proto, BagError, GROUND_TRUTH_TOPIC, PROTOBUF, RIG_ATTACHMENT};
 use crate::rig_file::{ConfigError, RigConfig};
+use crate::stream::ImuSample;
 use crate::track::image::GrayImage;
 
 /// MCAP magic, at both ends of the file.
@@ -80,12 +83,17 @@ pub struct FrameSetRecord {
     pub images: Vec<GrayImage>,
     /// `T_world_rig` at this time, in simulated bags.
     pub ground_truth: Option<Isometry3<f64>>,
+    /// The `/imu` samples stamped in `(previous set's timestamp, this one's]`
+    /// (the first set: every sample up to it), oldest first; empty without
+    /// an IMU channel.
+    pub imu: Vec<ImuSample>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum Role {
     Camera(usize),
     GroundTruth,
+    Imu,
 }
 
 #[derive(Clone, Debug)]
@@ -142,6 +150,7 @@ pub struct BagReader {
     cameras: Vec<CameraSpec>,
     roles: HashMap<u16, Role>,
     ground_truth_channel: Option<u16>,
+    imu_channel: Option<u16>,
     /// Chunks in reading order (first log time, then file position).
     chunks: Vec<ChunkEntry>,
     stats: Option<mcap::records::Statistics>,
@@ -174,6 +183,7 @@ impl BagReader {
                 let rig = read_rig(&ctx, &mut file, &summary, data_end)?;
                 let cameras = camera_specs(&rig);
                 let (roles, ground_truth_channel) = check_channels(&ctx, &summary, &cameras)?;
+                let imu_channel = imu_channel_of(&roles);
                 Ok(Self {
                     path: path.to_path_buf(),
                     recovery,
@@ -182,6 +192,7 @@ impl BagReader {
                     cameras,
                     roles,
                     ground_truth_channel,
+                    imu_channel,
                     chunks,
                     stats: summary.stats,
                     indexed_frame_sets: None,
@@ -289,6 +300,7 @@ impl BagReader {
         }
         add_channels(ctx, &mut summary, channels)?;
         let (roles, ground_truth_channel) = check_channels(ctx, &summary, &cameras)?;
+        let imu_channel = imu_channel_of(&roles);
         let mut indexed = 0u64;
         for c in &chunks {
             if let Some(span) = c.message_indexes {
@@ -306,6 +318,7 @@ impl BagReader {
             cameras,
             roles,
             ground_truth_channel,
+            imu_channel,
             chunks,
             stats: None,
             indexed_frame_sets: Some(indexed),
@@ -354,6 +367,17 @@ impl BagReader {
                 .is_some_and(|id| self.count_of(id) > 0),
             None => self.ground_truth_channel.is_some(),
         }
+    }
+
+    /// Whether the bag has an `/imu` channel (its samples fill
+    /// [`FrameSetRecord::imu`]).
+    pub fn has_imu(&self) -> bool {
+        self.imu_channel.is_some()
+    }
+
+    /// IMU messages according to the summary statistics (0 if unknown).
+    pub fn imu_sample_count(&self) -> u64 {
+        self.imu_channel.map_or(0, |id| self.count_of(id))
     }
 
     /// Number of frame sets according to the summary statistics: the largest
@@ -405,6 +429,13 @@ fn index_damage(e: &BagError) -> bool {
         e,
         BagError::Truncated { .. } | BagError::Corrupt { .. } | BagError::Unsupported { .. }
     )
+}
+
+fn imu_channel_of(roles: &HashMap<u16, Role>) -> Option<u16> {
+    roles
+        .iter()
+        .find(|(_, r)| **r == Role::Imu)
+        .map(|(&id, _)| id)
 }
 
 fn camera_specs(rig: &RigConfig) -> Vec<CameraSpec> {
@@ -996,7 +1027,36 @@ fn check_channels(
         }
         None => None,
     };
+    if let Some(channel) = by_topic.get(IMU_TOPIC) {
+        check_imu_channel(ctx, channel)?;
+        roles.insert(channel.id, Role::Imu);
+    }
     Ok((roles, ground_truth))
+}
+
+/// The `/imu` channel must be `sensor_msgs/msg/Imu` (`ros2msg`) in `cdr`.
+fn check_imu_channel(ctx: &Ctx, channel: &mcap::Channel) -> Result<(), BagError> {
+    let topic = &channel.topic;
+    if channel.message_encoding != CDR {
+        return Err(ctx.bad_channel(
+            topic,
+            format!(
+                "message encoding `{}`, expected `{CDR}`",
+                channel.message_encoding
+            ),
+        ));
+    }
+    match channel.schema.as_ref() {
+        Some(s) if s.name == IMU_SCHEMA && s.encoding == ROS2MSG => Ok(()),
+        Some(s) => Err(ctx.bad_channel(
+            topic,
+            format!(
+                "schema `{}` ({}), expected `{IMU_SCHEMA}` ({ROS2MSG})",
+                s.name, s.encoding
+            ),
+        )),
+        None => Err(ctx.bad_channel(topic, format!("no schema, expected `{IMU_SCHEMA}`"))),
+    }
 }
 
 #[cfg(test)]

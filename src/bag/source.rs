@@ -1,7 +1,8 @@
 //! [`BagSource`]: a recorded (or simulated) MCAP bag as a [`FrameSource`].
 //!
 //! Frame sets come out in log-time order, numbered from 0; the bag's
-//! `rig.toml` describes the cameras (`images[i]` is its `i`-th camera). The
+//! `rig.toml` describes the cameras (`images[i]` is its `i`-th camera), and
+//! each set carries the bag's `/imu` samples since the previous one. The
 //! first bad record ends the stream with [`SourceError::Bag`], which names
 //! the bag and the record (see [`crate::bag`]): `replay` reports it and exits
 //! non-zero, after publishing every pose before it.
@@ -76,6 +77,12 @@ impl BagSource {
     pub fn has_ground_truth(&self) -> bool {
         self.reader.has_ground_truth()
     }
+
+    /// Whether the bag has an `/imu` channel (frame sets then carry its
+    /// samples in [`FrameSet::imu`]).
+    pub fn has_imu(&self) -> bool {
+        self.reader.has_imu()
+    }
 }
 
 impl FrameSource for BagSource {
@@ -113,7 +120,7 @@ impl FrameSource for BagSource {
             timestamp_ns: record.timestamp_ns,
             images: record.images,
             ground_truth: record.ground_truth,
-            imu: Vec::new(),
+            imu: record.imu,
         }))
     }
 }

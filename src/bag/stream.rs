@@ -1,5 +1,11 @@
 //! [`FrameSets`]: a bag's frame sets streamed chunk by chunk in log-time
 //! order (see the `reader` module doc for the merge rule and salvage mode).
+//!
+//! IMU messages (`/imu`) are not part of a frame set's log time: they are
+//! buffered in log-time order, and a frame set that completes takes the
+//! buffered samples stamped up to its own timestamp, so each set holds those
+//! of `(previous delivered set, this set]` (a set dropped in salvage leaves
+//! its samples to the next one).
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::fs::File;
@@ -14,7 +20,8 @@ use nalgebra::Isometry3;
 use super::decode::{decode, Decoded};
 use super::reader::{check_schema_of, CameraSpec, Ctx, FrameSetRecord, Recovery, Role, MAX_RECORD};
 use super::scan::{indexed_log_times, ChunkEntry};
-use super::{proto, BagError, GROUND_TRUTH_TOPIC};
+use super::{proto, BagError, GROUND_TRUTH_TOPIC, IMU_TOPIC};
+use crate::stream::ImuSample;
 use crate::track::image::GrayImage;
 
 struct Queued {
@@ -42,8 +49,11 @@ pub struct FrameSets {
     roles: HashMap<u16, Role>,
     /// Schemas declared inside chunks (channels added while streaming).
     schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
-    /// Messages released per camera, then ground truth (message indexes in errors).
+    /// Messages released per camera, then ground truth, then IMU (message
+    /// indexes in errors).
     message_counts: Vec<u64>,
+    /// IMU samples released and not yet given to a frame set, oldest first.
+    imu: Vec<ImuSample>,
     pending: Option<Pending>,
     done: bool,
     /// Salvage: what was skipped, yielded before the next frame set.
@@ -113,7 +123,7 @@ impl FrameSets {
         cameras: Vec<CameraSpec>,
         roles: HashMap<u16, Role>,
     ) -> Self {
-        let message_counts = vec![0; cameras.len() + 1];
+        let message_counts = vec![0; cameras.len() + 2];
         Self {
             path,
             file,
@@ -126,6 +136,7 @@ impl FrameSets {
             roles,
             schemas: HashMap::new(),
             message_counts,
+            imu: Vec::new(),
             pending: None,
             done: false,
             warnings: VecDeque::new(),
@@ -276,7 +287,7 @@ impl FrameSets {
         }
     }
 
-    fn finish_set(&self, set: Pending) -> Result<FrameSetRecord, BagError> {
+    fn finish_set(&mut self, set: Pending) -> Result<FrameSetRecord, BagError> {
         let missing: Vec<String> = set
             .images
             .iter()
@@ -291,10 +302,14 @@ impl FrameSets {
                 missing,
             });
         }
+        let upto = self
+            .imu
+            .partition_point(|s| s.timestamp_ns <= set.timestamp_ns);
         Ok(FrameSetRecord {
             timestamp_ns: set.timestamp_ns,
             images: set.images.into_iter().flatten().collect(),
             ground_truth: set.ground_truth,
+            imu: self.imu.drain(..upto).collect(),
         })
     }
 
@@ -312,6 +327,7 @@ impl FrameSets {
         let (slot, topic) = match queued.role {
             Role::Camera(i) => (i, self.cameras[i].topic.clone()),
             Role::GroundTruth => (self.cameras.len(), GROUND_TRUTH_TOPIC.to_string()),
+            Role::Imu => (self.cameras.len() + 1, IMU_TOPIC.to_string()),
         };
         let index = self.message_counts[slot];
         self.message_counts[slot] += 1;
@@ -340,6 +356,11 @@ impl FrameSets {
             }
             Err(e) => return Err(e),
         };
+        if let Decoded::Imu(sample) = decoded {
+            // Released in log-time order, so the buffer stays sorted.
+            self.imu.push(sample);
+            return Ok(None);
+        }
         let mut finished = None;
         match &self.pending {
             Some(p) if p.timestamp_ns == log_time => {}

@@ -11,6 +11,13 @@
 //! syncs the file; a bag dropped without `finish` still gets its summary from
 //! the `mcap` writer's `Drop`, but I/O errors are then lost.
 //!
+//! A bag with an IMU ([`create_with_channels`](BagWriter::create_with_channels),
+//! `imu: Some(..)`) declares the `/imu` channel (`sensor_msgs/msg/Imu`, CDR;
+//! [`super::ros2_imu`]) at the start with the image channels;
+//! [`write_imu`](BagWriter::write_imu) logs one sample at its own stamp into
+//! the open chunk, which the next frame set's chunk sync puts on disk (the
+//! samples of `(previous set, this set]` travel in this set's chunk).
+//!
 //! # Crash safety
 //! A recorder can die without `finish` (SIGKILL, power cut): the file then
 //! has no footer and no summary, and the reader salvages it by scanning its
@@ -34,10 +41,12 @@ use nalgebra::Isometry3;
 use prost::Message as _;
 
 use super::proto::{self, RawImage};
+use super::ros2_imu::{self, ImuCovariance, CDR, IMU_SCHEMA, IMU_TOPIC, ROS2MSG};
 use super::{
     image_topic, BagError, GROUND_TRUTH_TOPIC, MONO8, PROTOBUF, RIG_ATTACHMENT, WORLD_FRAME,
 };
 use crate::rig_file::RigConfig;
+use crate::stream::ImuSample;
 use crate::track::image::ImageView;
 
 /// Upper bound on the uncompressed chunk size: every frame set is its own
@@ -53,6 +62,24 @@ struct CameraChannel {
     channel_id: u16,
 }
 
+/// The optional channels of a bag, declared at create time so that a
+/// cut-off bag still has them.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BagChannels {
+    /// `/rig/ground_truth` (simulated bags).
+    pub ground_truth: bool,
+    /// `/imu`, with the covariances its messages carry (zero: unknown).
+    pub imu: Option<ImuCovariance>,
+}
+
+/// The `/imu` channel of a bag being written.
+struct ImuChannel {
+    channel_id: u16,
+    covariance: ImuCovariance,
+    last_stamp_ns: Option<u64>,
+    sequence: u32,
+}
+
 /// Writes a bag; see the module doc of [`crate::bag`] for the layout.
 pub struct BagWriter {
     path: PathBuf,
@@ -62,6 +89,7 @@ pub struct BagWriter {
     sync_handle: File,
     cameras: Vec<CameraChannel>,
     ground_truth_channel: Option<u16>,
+    imu_channel: Option<ImuChannel>,
     last_timestamp_ns: Option<u64>,
     frame_sets: u64,
     /// Reused message (its `data` keeps its capacity) and encode buffer.
@@ -74,17 +102,29 @@ impl BagWriter {
     /// the image channels `/cam{i}/image` of its cameras (the ground-truth
     /// channel is declared with the first pose, so recorded bags carry none).
     pub fn create(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
-        Self::create_with(path, rig, false)
+        Self::create_with_channels(path, rig, &BagChannels::default())
     }
 
     /// As [`create`](Self::create), for a bag that will carry ground truth
     /// (simulated): its channel is declared at the start with the image
     /// channels, so a cut-off bag whose first frame set is lost still has it.
     pub fn create_with_ground_truth(path: &Path, rig: &RigConfig) -> Result<Self, BagError> {
-        Self::create_with(path, rig, true)
+        let channels = BagChannels {
+            ground_truth: true,
+            imu: None,
+        };
+        Self::create_with_channels(path, rig, &channels)
     }
 
-    fn create_with(path: &Path, rig: &RigConfig, ground_truth: bool) -> Result<Self, BagError> {
+    /// As [`create`](Self::create), declaring the optional channels of
+    /// `channels` at the start (the rig's `[imu]` block, if any, travels in
+    /// `rig.toml` as every other key).
+    pub fn create_with_channels(
+        path: &Path,
+        rig: &RigConfig,
+        channels: &BagChannels,
+    ) -> Result<Self, BagError> {
+        let ground_truth = channels.ground_truth;
         let path_buf = path.to_path_buf();
         // The attachment must parse back, or the bag would not open.
         let rig_toml = rig.to_toml_string();
@@ -152,6 +192,7 @@ impl BagWriter {
             sync_handle,
             cameras,
             ground_truth_channel: None,
+            imu_channel: None,
             last_timestamp_ns: None,
             frame_sets: 0,
             image_msg: RawImage {
@@ -164,6 +205,9 @@ impl BagWriter {
         // start of a cut-off bag describes it.
         if ground_truth {
             writer.ground_truth_channel()?;
+        }
+        if let Some(covariance) = channels.imu {
+            writer.declare_imu_channel(covariance)?;
         }
         writer.sync_chunk(None)?;
         Ok(writer)
@@ -297,6 +341,74 @@ impl BagWriter {
             }
         }
         Ok(())
+    }
+
+    fn declare_imu_channel(&mut self, covariance: ImuCovariance) -> Result<(), BagError> {
+        let mcap_err = |what: &str| {
+            let path = self.path.clone();
+            let what = what.to_string();
+            move |source| BagError::Mcap { path, what, source }
+        };
+        let schema_id = self
+            .mcap
+            .add_schema(IMU_SCHEMA, ROS2MSG, ros2_imu::IMU_SCHEMA_TEXT.as_bytes())
+            .map_err(mcap_err("cannot write the sensor_msgs/msg/Imu schema"))?;
+        let channel_id = self
+            .mcap
+            .add_channel(schema_id, IMU_TOPIC, CDR, &BTreeMap::new())
+            .map_err(mcap_err("cannot write the /imu channel"))?;
+        self.imu_channel = Some(ImuChannel {
+            channel_id,
+            covariance,
+            last_stamp_ns: None,
+            sequence: 0,
+        });
+        Ok(())
+    }
+
+    /// Writes one IMU sample on `/imu`, logged at its stamp, which must
+    /// increase from sample to sample; its values must be finite. The bag
+    /// must have been created with an IMU channel. The sample reaches the
+    /// disk with the next frame set's chunk (or [`finish`](Self::finish)).
+    pub fn write_imu(&mut self, sample: &ImuSample) -> Result<(), BagError> {
+        let invalid = |detail: String| BagError::InvalidInput {
+            path: self.path.clone(),
+            detail,
+        };
+        let t = sample.timestamp_ns;
+        let Some(imu) = self.imu_channel.as_mut() else {
+            return Err(invalid(format!(
+                "IMU sample at {t} ns: the bag was created without an {IMU_TOPIC} channel"
+            )));
+        };
+        if let Some(last) = imu.last_stamp_ns {
+            if t <= last {
+                return Err(invalid(format!(
+                    "IMU stamps must increase: {t} ns after {last} ns"
+                )));
+            }
+        }
+        if !sample.is_finite() || i32::try_from(t / 1_000_000_000).is_err() {
+            return Err(invalid(format!(
+                "IMU sample at {t} ns is not finite or its stamp does not fit a ROS 2 time"
+            )));
+        }
+        ros2_imu::encode_imu(sample, &imu.covariance, &mut self.encoded);
+        let header = mcap::records::MessageHeader {
+            channel_id: imu.channel_id,
+            sequence: imu.sequence,
+            log_time: t,
+            publish_time: t,
+        };
+        imu.sequence = imu.sequence.wrapping_add(1);
+        imu.last_stamp_ns = Some(t);
+        self.mcap
+            .write_to_known_channel(&header, &self.encoded)
+            .map_err(|source| BagError::Mcap {
+                path: self.path.clone(),
+                what: format!("cannot write {IMU_TOPIC} at {t} ns"),
+                source,
+            })
     }
 
     /// The ground-truth channel, declared (with its schema) on first use.

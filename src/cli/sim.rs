@@ -18,6 +18,20 @@
 //! whole. Frames are rendered and written one
 //! frame set at a time, so a 3000-frame flight needs no more memory than a
 //! short one.
+//!
+//! # IMU
+//! A bag also gets the autopilot's IMU on `/imu` ([`crate::sim::imu`]), on by
+//! default (`--no-imu` turns it off): `--imu-rate-hz` samples per second
+//! (default 200) of gyro and accelerometer with the noise of
+//! [`ImuNoise::pixhawk_class`] (`--imu-noise none` for an ideal one), stamped
+//! with a camera-IMU offset of `--imu-offset-ms` (a sample stamped `t` was
+//! taken at camera time `t + d`). The IMU is in the body: `R_rig_imu =
+//! R_body_rig^T` (`--mount`; the identity on the built-in and aggressive
+//! flights), or the rig file's `[imu]` rotation, or `--imu-rotation`. The
+//! bag's `rig.toml` gets that `[imu]` rotation with `time_offset_ms = 0`: the
+//! simulated offset is what `spherevo calibrate` has to find. The samples
+//! stamped in `(previous frame set, this one]` are written just before each
+//! frame set, so they share its chunk. A folder output has no IMU.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -28,8 +42,10 @@ use std::time::Instant;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::bag::BagWriter;
-use crate::config::{Rig, RigConfig};
+use crate::bag::{BagChannels, BagWriter, ImuCovariance};
+use crate::config::{rows_of, Rig, RigConfig};
+use crate::rig_file::ImuMount;
+use crate::sim::imu::{synthesize, ImuNoise, ImuSpec};
 use crate::pipeline::TumWriter;
 use crate::sim::aggressive::Aggressive;
 use crate::sim::flight::Flight;
@@ -87,6 +103,67 @@ pub struct SimArgs {
     /// Sub-frames averaged for motion blur over the exposure (1 = none, <= 16).
     #[arg(long, default_value_t = 1)]
     pub blur: u32,
+    /// Writes no `/imu` channel (bags only; a folder never has one).
+    #[arg(long)]
+    pub no_imu: bool,
+    /// IMU samples per second.
+    #[arg(long, default_value_t = 200.0)]
+    pub imu_rate_hz: f64,
+    /// Simulated camera-IMU time offset `d`, ms: a sample stamped `t` was
+    /// taken at camera time `t + d` (the bag's rig.toml says 0).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub imu_offset_ms: f64,
+    /// `R_rig_imu` as `qw,qx,qy,qz` (default: the rig file's `[imu]`, else
+    /// `R_body_rig^T` of `--mount`, else the identity).
+    #[arg(long, value_name = "QW,QX,QY,QZ", allow_hyphen_values = true)]
+    pub imu_rotation: Option<String>,
+    /// IMU noise: `pixhawk` (ICM-20689 figures, `ImuNoise::pixhawk_class`)
+    /// or `none` (ideal readings).
+    #[arg(long, default_value = "pixhawk")]
+    pub imu_noise: String,
+}
+
+/// The IMU to simulate, from the flags (`None` with `--no-imu`).
+fn imu_spec(args: &SimArgs, rig: &RigConfig) -> Result<Option<ImuSpec>, CliError> {
+    if args.no_imu {
+        return Ok(None);
+    }
+    if !(args.imu_rate_hz.is_finite() && (1.0..=10_000.0).contains(&args.imu_rate_hz)) {
+        return Err(format!(
+            "--imu-rate-hz {}: expected a rate in 1..=10000 Hz",
+            args.imu_rate_hz
+        )
+        .into());
+    }
+    if !(args.imu_offset_ms.is_finite() && args.imu_offset_ms.abs() < 1000.0) {
+        return Err(format!(
+            "--imu-offset-ms {}: expected a finite offset under 1000 ms",
+            args.imu_offset_ms
+        )
+        .into());
+    }
+    let noise = match args.imu_noise.as_str() {
+        "pixhawk" => ImuNoise::pixhawk_class(),
+        "none" => ImuNoise::ideal(),
+        other => {
+            return Err(format!("--imu-noise {other}: expected `pixhawk` or `none`").into());
+        }
+    };
+    let r_rig_imu = match (&args.imu_rotation, &rig.imu, &args.mount) {
+        (Some(q), _, _) => parse_mount(q)
+            .map_err(|_| format!("--imu-rotation {q}: expected `qw,qx,qy,qz`, four numbers of a rotation"))?
+            .to_rotation_matrix(),
+        (None, Some(mount), _) => mount.r_rig_imu(),
+        (None, None, Some(m)) => parse_mount(m)?.to_rotation_matrix().transpose(),
+        (None, None, None) => nalgebra::Rotation3::identity(),
+    };
+    Ok(Some(ImuSpec {
+        rate_hz: args.imu_rate_hz,
+        r_rig_imu,
+        noise,
+        time_offset_s: args.imu_offset_ms * 1e-3,
+        seed: args.seed ^ 0x1a2b_3c4d,
+    }))
 }
 
 /// Where the frames go.
@@ -119,10 +196,18 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
     if !(1..=16).contains(&args.blur) {
         return Err(format!("--blur {}: expected 1..=16 sub-frames", args.blur).into());
     }
-    let rig_cfg = match &args.rig {
+    let mut rig_cfg = match &args.rig {
         Some(p) => RigConfig::load(p)?,
         None => RigConfig::builtin_uav(),
     };
+    let is_bag = args.out.extension().is_some_and(|e| e == "mcap");
+    let imu = if is_bag { imu_spec(args, &rig_cfg)? } else { None };
+    if let Some(spec) = &imu {
+        rig_cfg.imu = Some(ImuMount {
+            rotation_rig_imu: rows_of(&spec.r_rig_imu),
+            time_offset_ms: 0.0,
+        });
+    }
     let rig = Rig::from_cameras(&rig_cfg.cameras);
     let hallway = Hallway::default();
     let (flight, frames) = flight(args, &rig, &hallway)?;
@@ -143,10 +228,33 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
     };
     let renderer = Renderer::new(&rig, scene, opts);
 
-    let is_bag = args.out.extension().is_some_and(|e| e == "mcap");
+    // The IMU over the whole flight, true times [0, last frame + |d|]
+    // (stamps past the last frame set are not written).
+    let last_frame_s = (frames - 1) as f64 / args.fps;
+    let imu_samples = match &imu {
+        Some(spec) => synthesize(
+            &*flight,
+            spec,
+            0.0,
+            last_frame_s + spec.time_offset_s.abs(),
+        ),
+        None => Vec::new(),
+    };
+    let mut imu_next = 0usize;
     let mut out = if is_bag {
-        Output::Bag(Box::new(BagWriter::create_with_ground_truth(
-            &args.out, &rig_cfg,
+        let covariance = imu.map(|spec| {
+            let (gyro_var, accel_var) = spec.noise.sample_variances(spec.rate_hz);
+            ImuCovariance {
+                gyro_var,
+                accel_var,
+            }
+        });
+        let channels = BagChannels {
+            ground_truth: true,
+            imu: covariance,
+        };
+        Output::Bag(Box::new(BagWriter::create_with_channels(
+            &args.out, &rig_cfg, &channels,
         )?))
     } else {
         std::fs::create_dir_all(&args.out).map_err(|e| io_err(&args.out, "cannot create", e))?;
@@ -176,6 +284,13 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
         let timestamp_ns = (t_s * 1e9).round() as u64;
         match &mut out {
             Output::Bag(w) => {
+                while let Some(sample) = imu_samples.get(imu_next) {
+                    if sample.timestamp_ns > timestamp_ns {
+                        break;
+                    }
+                    w.write_imu(sample)?;
+                    imu_next += 1;
+                }
                 let mut views = Vec::with_capacity(buffers.len());
                 for (k, buf) in buffers.iter().enumerate() {
                     let (w, h) = renderer.image_size(k).unwrap_or((0, 0));
@@ -209,8 +324,15 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
             f.flush().map_err(|e| io_err(&gt_path, "cannot write", e))?;
         }
     }
+    let imu_note = match &imu {
+        Some(spec) => format!(
+            " with {imu_next} IMU samples at {} Hz (offset {} ms)",
+            spec.rate_hz, args.imu_offset_ms
+        ),
+        None => String::new(),
+    };
     println!(
-        "rendered {} frame sets of {} cameras to {} in {:.1} s",
+        "rendered {} frame sets of {} cameras to {}{imu_note} in {:.1} s",
         frames,
         rig.cameras.len(),
         args.out.display(),

@@ -71,6 +71,44 @@ impl ImuNoise {
             accel_initial_bias: 0.0,
         }
     }
+
+    /// A Pixhawk-class IMU: the TDK InvenSense ICM-20689 of the Pixhawk 4 /
+    /// Cube-class autopilots, with the typical figures of its datasheet
+    /// (DS-000143, Tables 1 and 2, at 25 degC):
+    /// - gyro rate noise spectral density 0.008 deg/s/sqrt(Hz)
+    ///   = 0.008 * pi / 180 = 1.396e-4 rad/s/sqrt(Hz);
+    /// - accelerometer noise spectral density 100 ug/sqrt(Hz)
+    ///   = 100e-6 * 9.80665 = 9.807e-4 m/s^2/sqrt(Hz).
+    ///
+    /// The datasheet gives no bias instability or random walk (only the
+    /// initial zero-rate offset of +-5 deg/s, which an autopilot removes
+    /// with its gyro calibration at boot). The random walks are those
+    /// commonly identified by Allan variance for MEMS IMUs of this class
+    /// (as in Kalibr's IMU noise model for consumer MEMS parts): 2e-5
+    /// rad/s^2/sqrt(Hz) and 3e-4 m/s^3/sqrt(Hz). The initial biases are
+    /// what is left after the autopilot's calibration: 0.1 deg/s
+    /// (1.745e-3 rad/s) per gyro axis and 0.05 m/s^2 per accelerometer
+    /// axis.
+    pub fn pixhawk_class() -> Self {
+        Self {
+            gyro_noise_density: 0.008_f64.to_radians(),
+            gyro_bias_random_walk: 2e-5,
+            accel_noise_density: 100e-6 * GRAVITY_M_S2,
+            accel_bias_random_walk: 3e-4,
+            gyro_initial_bias: 0.1_f64.to_radians(),
+            accel_initial_bias: 0.05,
+        }
+    }
+
+    /// Variance per axis of one sample's white noise at `rate_hz`:
+    /// `(sigma_g^2 rate, sigma_a^2 rate)` (the discrete-time noise of the
+    /// module doc), for the covariances a bag's IMU messages carry.
+    pub fn sample_variances(&self, rate_hz: f64) -> (f64, f64) {
+        (
+            self.gyro_noise_density.powi(2) * rate_hz,
+            self.accel_noise_density.powi(2) * rate_hz,
+        )
+    }
 }
 
 /// What to simulate: rate, mount, noise, offset, seed.
@@ -240,6 +278,17 @@ mod tests {
             (var / expected - 1.0).abs() < 0.15,
             "variance {var} vs {expected}"
         );
+    }
+
+    /// The Pixhawk-class figures are the datasheet's, converted to SI.
+    #[test]
+    fn pixhawk_class_figures_are_the_datasheets() {
+        let n = ImuNoise::pixhawk_class();
+        assert!((n.gyro_noise_density - 1.3963e-4).abs() < 1e-8);
+        assert!((n.accel_noise_density - 9.8067e-4).abs() < 1e-8);
+        let (g, a) = n.sample_variances(200.0);
+        assert!((g.sqrt() - 1.3963e-4 * 200f64.sqrt()).abs() < 1e-7);
+        assert!((a - 200.0 * 9.8067e-4f64.powi(2)).abs() < 1e-9);
     }
 
     #[test]

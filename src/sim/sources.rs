@@ -23,7 +23,9 @@ use super::flight::Flight;
 use super::hallway::Hallway;
 use super::render::{builtin_renderer, Renderer, BUILTIN_FPS};
 use crate::geometry::rig::Rig;
-use crate::stream::{CameraFeatures, FrameSet, FrameSource, SourceError, TrackedBearing};
+use crate::stream::{
+    CameraFeatures, FrameSet, FrameSource, ImuSample, SourceError, TrackedBearing,
+};
 use crate::track::synth::BlobTexture;
 use crate::track::GrayImage;
 
@@ -479,6 +481,9 @@ pub struct RenderedSource {
     pub black: Vec<(usize, u64, u64)>,
     /// Deliver an error instead of this frame set (then end).
     pub error_at: Option<u64>,
+    /// IMU samples to attach (oldest first) and the first not yet attached.
+    imu: Vec<ImuSample>,
+    imu_next: usize,
 }
 
 impl RenderedSource {
@@ -520,7 +525,19 @@ impl RenderedSource {
             pool: (0..n).map(|_| Vec::new()).collect(),
             black: Vec::new(),
             error_at: None,
+            imu: Vec::new(),
+            imu_next: 0,
         }
+    }
+
+    /// Attaches IMU samples (oldest first, e.g. from
+    /// [`crate::sim::imu::synthesize`]): each frame set gets those stamped in
+    /// `(previous set's timestamp, its own]` (the first: all up to it), as
+    /// [`crate::sim::imu::split_by_frames`] splits them.
+    pub fn with_imu(mut self, samples: Vec<ImuSample>) -> Self {
+        self.imu = samples;
+        self.imu_next = 0;
+        self
     }
 
     pub fn renderer(&self) -> &Renderer {
@@ -570,12 +587,16 @@ impl RenderedSource {
             }
             images.push(img);
         }
+        let timestamp_ns = (t_s * 1e9).round() as u64;
+        let start = self.imu_next;
+        let upto = start + self.imu[start..].partition_point(|s| s.timestamp_ns <= timestamp_ns);
+        self.imu_next = upto;
         FrameSet {
             sequence: n,
-            timestamp_ns: (t_s * 1e9).round() as u64,
+            timestamp_ns,
             images,
             ground_truth: Some(pose),
-            imu: Vec::new(),
+            imu: self.imu[start..upto].to_vec(),
         }
     }
 }

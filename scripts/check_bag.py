@@ -11,6 +11,11 @@ spherevo), and checks the contract of docs/contracts.md "Bag":
   frame_id = the camera's name, timestamp = log time;
 - `/rig/ground_truth` (optional): `foxglove.PoseInFrame`, frame_id "world",
   unit quaternion, timestamp = log time;
+- `/imu` (optional): `sensor_msgs/msg/Imu`, `ros2msg` schema, `cdr` messages,
+  decoded by `mcap-ros2-support` from the schema text in the bag: frame_id
+  "imu", header.stamp = log time, orientation_covariance[0] = -1 (no
+  orientation), finite angular velocity and linear acceleration; and rig.toml
+  has an [imu] block;
 - every frame set (log time) has one image from every camera;
 - message counts match the summary statistics.
 
@@ -18,8 +23,11 @@ Prints the message count per channel and the attachment names, then `OK` or
 the problems found. Exit status 0 if the bag is fine, 1 if any problem was
 found, 2 if it could not be read at all.
 
-    pip install mcap mcap-protobuf-support
-    python3 scripts/check_bag.py BAG [--quiet]
+`--print-imu N` prints the first N IMU samples as `imu T_NS GX GY GZ AX AY AZ`
+lines (for tests that compare values).
+
+    pip install mcap mcap-protobuf-support mcap-ros2-support
+    python3 scripts/check_bag.py BAG [--quiet] [--print-imu N]
 """
 
 import argparse
@@ -31,13 +39,19 @@ from collections import Counter, defaultdict
 try:
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 except ImportError as e:  # pragma: no cover
-    print(f"check_bag: {e}; run `pip install mcap mcap-protobuf-support`", file=sys.stderr)
+    print(
+        f"check_bag: {e}; run `pip install mcap mcap-protobuf-support mcap-ros2-support`",
+        file=sys.stderr,
+    )
     sys.exit(2)
 
 IMAGE_SCHEMA = "foxglove.RawImage"
 POSE_SCHEMA = "foxglove.PoseInFrame"
 GROUND_TRUTH_TOPIC = "/rig/ground_truth"
+IMU_TOPIC = "/imu"
+IMU_SCHEMA = "sensor_msgs/msg/Imu"
 MAX_PROBLEMS_SHOWN = 20
 
 
@@ -50,16 +64,23 @@ def stamp_ns(msg):
 
 
 class Checker:
-    def __init__(self, path):
+    def __init__(self, path, print_imu=0):
         self.path = path
         self.problems = []
+        self.print_imu = print_imu
+        self.imu_printed = 0
+        self.rig_has_imu = False
 
     def problem(self, text):
         self.problems.append(text)
 
     def check(self):
         with open(self.path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+            reader = make_reader(
+                f,
+                validate_crcs=True,
+                decoder_factories=[DecoderFactory(), Ros2DecoderFactory()],
+            )
             summary = reader.get_summary()
             if summary is None:
                 self.problem("no summary section (unindexed bag)")
@@ -90,6 +111,7 @@ class Checker:
         except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
             self.problem(f"rig.toml does not parse: {e}")
             return []
+        self.rig_has_imu = isinstance(rig.get("imu"), dict)
         cameras = rig.get("cameras")
         if not isinstance(cameras, list) or not cameras:
             self.problem("rig.toml has no [[cameras]] block")
@@ -125,6 +147,18 @@ class Checker:
         if GROUND_TRUTH_TOPIC in by_topic:
             if self.check_schema(summary, by_topic[GROUND_TRUTH_TOPIC][0], POSE_SCHEMA):
                 roles[GROUND_TRUTH_TOPIC] = "gt"
+        if IMU_TOPIC in by_topic:
+            channel = by_topic[IMU_TOPIC][0]
+            schema = summary.schemas.get(channel.schema_id)
+            got = None if schema is None else (schema.name, schema.encoding)
+            if channel.message_encoding != "cdr":
+                self.problem(f"{IMU_TOPIC}: message encoding {channel.message_encoding!r}")
+            elif got != (IMU_SCHEMA, "ros2msg"):
+                self.problem(f"{IMU_TOPIC}: schema {got}, expected ({IMU_SCHEMA!r}, 'ros2msg')")
+            else:
+                roles[IMU_TOPIC] = "imu"
+            if not self.rig_has_imu:
+                self.problem(f"{IMU_TOPIC}: the bag has an IMU but rig.toml has no [imu] block")
         return roles
 
     def check_schema(self, summary, channel, name):
@@ -149,6 +183,9 @@ class Checker:
             where = f"{topic} message #{index} (log time {message.log_time} ns)"
             role = roles.get(topic)
             if role is None:
+                continue
+            if role == "imu":
+                self.check_imu(where, message.log_time, msg)
                 continue
             if stamp_ns(msg) != message.log_time:
                 self.problem(f"{where}: timestamp {stamp_ns(msg)} ns != log time")
@@ -177,6 +214,22 @@ class Checker:
         self.frame_sets = len(sets)
         return counts
 
+    def check_imu(self, where, log_time, msg):
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp != log_time:
+            self.problem(f"{where}: header.stamp {stamp} ns != log time")
+        if msg.header.frame_id != "imu":
+            self.problem(f"{where}: frame_id {msg.header.frame_id!r}, expected 'imu'")
+        if msg.orientation_covariance[0] != -1.0:
+            self.problem(f"{where}: orientation_covariance[0] is not -1 (no orientation)")
+        w, a = msg.angular_velocity, msg.linear_acceleration
+        values = [w.x, w.y, w.z, a.x, a.y, a.z]
+        if not all(math.isfinite(v) for v in values):
+            self.problem(f"{where}: non-finite values {values}")
+        if self.imu_printed < self.print_imu:
+            self.imu_printed += 1
+            print("imu", log_time, " ".join(repr(v) for v in values))
+
     def check_pose(self, where, msg):
         if msg.frame_id != "world":
             self.problem(f"{where}: frame_id {msg.frame_id!r}, expected 'world'")
@@ -192,9 +245,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("bag", help="the .mcap file")
     parser.add_argument("--quiet", action="store_true", help="print only problems")
+    parser.add_argument("--print-imu", type=int, default=0, metavar="N",
+                        help="print the first N IMU samples")
     args = parser.parse_args()
 
-    checker = Checker(args.bag)
+    checker = Checker(args.bag, args.print_imu)
     try:
         result = checker.check()
     except Exception as e:  # noqa: BLE001 - any reader failure means an unreadable bag

@@ -38,6 +38,13 @@
 //! The residual of a measurement is the angle of `A^T X B X^T`; the report
 //! gives its RMS per camera and pooled over all cameras.
 //!
+//! 5. **IMU.** When the frame sets carry IMU samples, the reference camera's
+//!    motions (their frame times and `A`) and the samples are handed to
+//!    [`calibrate_imu`](super::calibrate_imu), which finds `R_rig_imu`, the
+//!    camera-IMU time offset and the gyro bias from the same `AX = XB`
+//!    ([`CalibrationReport::imu`]; a failure there is reported in
+//!    `imu_error` and does not fail the cameras' calibration).
+//!
 //! Offline code: snapshots of the open starts are copied (a few kB per
 //! camera); nothing here runs in the flight loop.
 
@@ -51,7 +58,12 @@ use crate::geometry::{rotation_angle_between_deg, EstimateError};
 use crate::rig_file::{rows_of, RigConfig};
 use crate::track::{TrackError, Tracker, TrackerOptions};
 
+use super::calibrate_imu::{
+    calibrate_imu, ImuCalibrateOptions, ImuCalibration, VisionMotion,
+};
 use super::{FrameSource, SourceError};
+use crate::rig_file::ImuMount;
+use crate::stream::ImuSample;
 
 /// Parameters of the calibration (see the module doc).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -71,6 +83,8 @@ pub struct CalibrateOptions {
     pub ransac_threshold_px: f64,
     pub tracker: TrackerOptions,
     pub seed: u64,
+    /// The camera-IMU calibration's parameters.
+    pub imu: ImuCalibrateOptions,
 }
 
 impl Default for CalibrateOptions {
@@ -84,6 +98,7 @@ impl Default for CalibrateOptions {
             ransac_threshold_px: 1.5,
             tracker: TrackerOptions::default(),
             seed: 0x5eed,
+            imu: ImuCalibrateOptions::default(),
         }
     }
 }
@@ -144,6 +159,13 @@ pub struct CalibrationReport {
     /// Mean rotation angle of the motions, degrees.
     pub mean_motion_deg: f64,
     pub options: CalibrateOptions,
+    /// The camera-IMU calibration, when the frame sets carried IMU samples
+    /// and it succeeded.
+    pub imu: Option<ImuCalibration>,
+    /// Why the camera-IMU calibration failed (IMU samples present).
+    pub imu_error: Option<String>,
+    /// IMU samples seen.
+    pub imu_samples: usize,
 }
 
 impl CalibrationReport {
@@ -154,17 +176,35 @@ impl CalibrationReport {
         }
     }
 
+    /// Sets the IMU's `rotation_error_deg` against a reference `R_rig_imu`
+    /// (a simulated bag's `[imu]` block).
+    pub fn compare_imu_with(&mut self, r_rig_imu: &Rotation3<f64>) {
+        if let Some(imu) = self.imu.as_mut() {
+            imu.rotation_error_deg = Some(rotation_angle_between_deg(&imu.r_rig_imu, r_rig_imu));
+        }
+    }
+
     /// `rig` with the estimated rotations (everything else unchanged).
     pub fn calibrated_rig(&self, rig: &RigConfig) -> RigConfig {
         let mut out = rig.clone();
         for (c, est) in out.cameras.iter_mut().zip(&self.cameras) {
             c.rotation_rig_cam = rows_of(&est.r_rig_cam);
         }
+        if let Some(imu) = &self.imu {
+            out.imu = Some(ImuMount {
+                rotation_rig_imu: rows_of(&imu.r_rig_imu),
+                time_offset_ms: imu.time_offset_ms,
+            });
+        }
         out
     }
 
     /// The calibrate JSON object of `docs/contracts.md`:
-    /// `{"cameras": [{"name", "rotation_error_deg", "measurements"}], "residual_deg"}`.
+    /// `{"cameras": [{"name", "rotation_error_deg", "measurements"}], "residual_deg",
+    /// "imu"}`, `imu` being `null` without IMU samples, else `{"rotation_rig_imu"
+    /// (rows), "time_offset_ms", "gyro_bias_rad_s", "measurements",
+    /// "residual_deg", "rotation_error_deg", "samples"}` or `{"error",
+    /// "samples"}`.
     pub fn to_json(&self) -> serde_json::Value {
         let cameras: Vec<_> = self
             .cameras
@@ -177,7 +217,24 @@ impl CalibrationReport {
                 })
             })
             .collect();
-        serde_json::json!({ "cameras": cameras, "residual_deg": self.residual_deg })
+        let imu = match (&self.imu, &self.imu_error) {
+            (Some(c), _) => serde_json::json!({
+                "rotation_rig_imu": rows_of(&c.r_rig_imu),
+                "time_offset_ms": c.time_offset_ms,
+                "gyro_bias_rad_s": c.gyro_bias_rad_s.as_slice(),
+                "measurements": c.measurements,
+                "residual_deg": c.residual_deg,
+                "rotation_error_deg": c.rotation_error_deg,
+                "samples": self.imu_samples,
+            }),
+            (None, Some(e)) => serde_json::json!({ "error": e, "samples": self.imu_samples }),
+            (None, None) => serde_json::Value::Null,
+        };
+        serde_json::json!({
+            "cameras": cameras,
+            "residual_deg": self.residual_deg,
+            "imu": imu,
+        })
     }
 
     /// Human-readable summary.
@@ -207,6 +264,33 @@ impl CalibrationReport {
                     .join("; ")
             ));
         }
+        match (&self.imu, &self.imu_error) {
+            (Some(c), _) => {
+                let r = rows_of(&c.r_rig_imu);
+                let err = c
+                    .rotation_error_deg
+                    .map_or("-".to_string(), |e| format!("{e:.3}"));
+                s.push_str(&format!(
+                    "imu: {} motions, {} samples, time offset {:+.3} ms, residual {:.3} deg RMS, \
+                     error {err} deg, gyro bias [{:+.5} {:+.5} {:+.5}] rad/s, R_rig_imu [{}]\n",
+                    c.measurements,
+                    self.imu_samples,
+                    c.time_offset_ms,
+                    c.residual_deg,
+                    c.gyro_bias_rad_s.x,
+                    c.gyro_bias_rad_s.y,
+                    c.gyro_bias_rad_s.z,
+                    r.iter()
+                        .map(|row| format!("{:+.5} {:+.5} {:+.5}", row[0], row[1], row[2]))
+                        .collect::<Vec<_>>()
+                        .join("; ")
+                ));
+            }
+            (None, Some(e)) => {
+                s.push_str(&format!("imu: {} samples, not calibrated: {e}\n", self.imu_samples))
+            }
+            (None, None) => {}
+        }
         s
     }
 }
@@ -218,6 +302,7 @@ type Snapshot = Option<Vec<(u64, Vector3<f64>)>>;
 /// An open start of a frame pair.
 struct Start {
     frame: u64,
+    timestamp_ns: u64,
     cameras: Vec<Snapshot>,
 }
 
@@ -319,10 +404,13 @@ pub fn calibrate(
     let mut motions = 0usize;
     let mut motion_angle_sum = 0.0;
     let mut starts: Vec<Start> = Vec::new();
+    let mut vision_motions: Vec<VisionMotion> = Vec::new();
+    let mut imu: Vec<ImuSample> = Vec::new();
 
     let mut frame = 0u64;
     while let Some(next) = source.next_frame_set() {
-        let set = next.map_err(|source| CalibrateError::Source { frame, source })?;
+        let mut set = next.map_err(|source| CalibrateError::Source { frame, source })?;
+        imu.append(&mut set.imu);
         let now: Vec<Snapshot> = cams
             .iter_mut()
             .enumerate()
@@ -372,6 +460,11 @@ pub fn calibrate(
             }
             motions += 1;
             motion_angle_sum += angle_a;
+            vision_motions.push(VisionMotion {
+                t_start_ns: start.timestamp_ns,
+                t_end_ns: set.timestamp_ns,
+                r_c0: a,
+            });
             for k in 1..ncam {
                 let Some(b) = cams[k].rotation(&start.cameras[k], &now[k], opts.min_tracks) else {
                     continue;
@@ -387,6 +480,7 @@ pub fn calibrate(
         if frame.is_multiple_of(stride as u64) && now[0].is_some() {
             starts.push(Start {
                 frame,
+                timestamp_ns: set.timestamp_ns,
                 cameras: now,
             });
         }
@@ -435,7 +529,18 @@ pub fn calibrate(
             rotation_error_deg: None,
         });
     }
+    let (imu_cal, imu_error) = if imu.is_empty() {
+        (None, None)
+    } else {
+        match calibrate_imu(&vision_motions, &imu, &r_rig_c0, &opts.imu) {
+            Ok(c) => (Some(c), None),
+            Err(e) => (None, Some(e.to_string())),
+        }
+    };
     Ok(CalibrationReport {
+        imu: imu_cal,
+        imu_error,
+        imu_samples: imu.len(),
         cameras,
         residual_deg: if count > 0 {
             (sum_sq / count as f64).sqrt()

@@ -52,6 +52,7 @@
 
 pub mod bundle;
 pub mod calibrate;
+pub mod calibrate_imu;
 pub mod covariance;
 pub mod eval;
 pub mod frontend;

@@ -376,11 +376,12 @@ impl Rig {
     }
 }
 
-/// Writes rig cameras back as rig TOML (for `calibrate --out`).
-pub fn rig_to_toml(cameras: &[CameraConfig]) -> String {
+/// Writes rig cameras, and the `[imu]` block if given, back as rig TOML
+/// (for `calibrate --out`).
+pub fn rig_to_toml(cameras: &[CameraConfig], imu: Option<&ImuMount>) -> String {
     RigConfig {
         cameras: cameras.to_vec(),
-        imu: None,
+        imu: imu.copied(),
     }
     .to_toml_string()
 }
@@ -398,6 +399,20 @@ pub fn rows_of(r: &Rotation3<f64>) -> [[f64; 3]; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rig_to_toml_keeps_the_imu_block() {
+        let rig = RigConfig::builtin_uav();
+        let imu = ImuMount {
+            rotation_rig_imu: rows_of(&Rotation3::from_euler_angles(0.1, 0.2, -0.3)),
+            time_offset_ms: 4.75,
+        };
+        let text = rig_to_toml(&rig.cameras, Some(&imu));
+        let back = RigConfig::from_toml_str(&text, Path::new("x.toml")).unwrap();
+        assert_eq!(back.imu, Some(imu));
+        let none = RigConfig::from_toml_str(&rig_to_toml(&rig.cameras, None), Path::new("x"));
+        assert_eq!(none.unwrap().imu, None);
+    }
 
     fn p() -> &'static Path {
         Path::new("rig-test.toml")

@@ -67,7 +67,9 @@ fn write_bag(path: &Path, sets: u64) -> Vec<ImuSample> {
     let mut w = BagWriter::create_with_channels(path, &rig, &channels).unwrap();
     let img = GrayImage::from_fn(32, 24, |x, y| (x * 7 + y * 3) as u8);
     let last = 1_000_000 + (sets - 1) * DT_FRAME;
-    let samples: Vec<ImuSample> = (0..=(last / DT_IMU + 3)).map(|k| sample(k * DT_IMU)).collect();
+    let samples: Vec<ImuSample> = (0..=(last / DT_IMU + 3))
+        .map(|k| sample(k * DT_IMU))
+        .collect();
     let mut next = 0;
     for n in 0..sets {
         let t = 1_000_000 + n * DT_FRAME;
@@ -123,7 +125,10 @@ fn samples_come_back_split_between_frame_sets() {
     }
     // The first set: 0 and... up to 1 ms (one sample); then 6 or 7 per set.
     assert_eq!(sets[0].1.len(), 1);
-    assert!(delivered < samples.len(), "samples after the last set are not delivered");
+    assert!(
+        delivered < samples.len(),
+        "samples after the last set are not delivered"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -273,7 +278,10 @@ fn a_corrupt_imu_message_names_the_bag_topic_and_time() {
         other => panic!("{other}"),
     }
     let text = err.to_string();
-    assert!(text.contains("bad-imu.mcap") && text.contains("/imu"), "{text}");
+    assert!(
+        text.contains("bad-imu.mcap") && text.contains("/imu"),
+        "{text}"
+    );
     assert!(!err.is_recoverable());
 
     // Salvage: the message is skipped, the four sets come out, set 2 with
@@ -390,7 +398,11 @@ fn sim_bags_carry_the_imu_and_python_decodes_it() {
     assert_eq!(lines.len(), 3, "{stdout}");
     let all: Vec<ImuSample> = sets.iter().flat_map(|s| s.imu.clone()).collect();
     for (line, s) in lines.iter().zip(&all) {
-        let v: Vec<f64> = line.split_whitespace().skip(1).map(|x| x.parse().unwrap()).collect();
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .skip(1)
+            .map(|x| x.parse().unwrap())
+            .collect();
         assert_eq!(v[0] as u64, s.timestamp_ns);
         let expect = [
             s.gyro_rad_s.x,

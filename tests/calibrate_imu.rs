@@ -1,5 +1,6 @@
 //! The camera-IMU calibration from motion as users run it: `spherevo sim`
-//! renders a flight whose IMU is mounted at a non-trivial `R_rig_imu` and
+//! renders 7 s of the aggressive flight (hover, then dashes, tilts and yaw
+//! bursts) whose IMU is mounted at a non-trivial `R_rig_imu` and
 //! stamped 5 ms early (`--imu-offset-ms 5`; the bag's rig.toml says 0), and
 //! `spherevo calibrate --json --out` finds the offset within 1 ms and the
 //! rotation within 0.5 deg (issue 14's must-shows 3 and 4), and writes them
@@ -13,8 +14,9 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use spherevo::config::RigConfig;
 use spherevo::geometry::rotation_angle_between_deg;
 
-/// Frame sets rendered (4 s of the built-in flight at 30 fps).
-const FRAMES: &str = "120";
+/// Frame sets rendered (7 s of the aggressive flight at 30 fps; measured
+/// there: offset 4.963 ms, rotation error 0.134 deg, 81 motions).
+const FRAMES: &str = "210";
 /// The simulated offset, ms.
 const OFFSET_MS: f64 = 5.0;
 
@@ -33,13 +35,21 @@ fn finds_the_imu_rotation_and_a_5_ms_offset_from_motion() {
     let bag = dir.join("imu.mcap");
     // R_rig_imu: 120 deg about a tilted axis (an autopilot mounted askew).
     let q = UnitQuaternion::from_axis_angle(
-        &nalgebra::Unit::new_normalize(Vector3::new(0.3, -1.0, 0.5)),
+        &nalgebra::Unit::new_normalize(Vector3::new(0.2449490, -0.8164966, 0.4082483)),
         120f64.to_radians(),
     );
     let truth = q.to_rotation_matrix();
     let q_arg = format!("{},{},{},{}", q.w, q.i, q.j, q.k);
     ok(&spherevo()
-        .args(["sim", "--seed", "2", "--frames", FRAMES])
+        .args([
+            "sim",
+            "--trajectory",
+            "aggressive",
+            "--seed",
+            "2",
+            "--frames",
+            FRAMES,
+        ])
         .args(["--imu-offset-ms", &OFFSET_MS.to_string()])
         .args(["--imu-rotation", &q_arg, "--out"])
         .arg(&bag)

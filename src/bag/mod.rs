@@ -59,9 +59,9 @@ mod writer;
 
 pub use error::BagError;
 pub use reader::{BagReader, FrameSetRecord, Recovery, SalvageNote};
+pub use ros2_imu::{ImuCovariance, IMU_TOPIC};
 pub use source::BagSource;
 pub use stream::FrameSets;
-pub use ros2_imu::{ImuCovariance, IMU_TOPIC};
 pub use writer::{BagChannels, BagWriter};
 
 /// Topic of camera `i`'s images.

@@ -53,10 +53,10 @@ use std::sync::Arc;
 use mcap::records::{op, ChunkIndex, Record};
 use nalgebra::Isometry3;
 
+use super::ros2_imu::{CDR, IMU_SCHEMA, IMU_TOPIC, ROS2MSG};
 use super::scan::{indexed_log_times, scan, ChunkEntry, Scan};
 use super::stream::{read_chunk_records, FrameSets};
 use super::writer::rig_attachment_path;
-use super::ros2_imu::{CDR, IMU_SCHEMA, IMU_TOPIC, ROS2MSG};
 use super::{crc32, image_topic, proto, BagError, GROUND_TRUTH_TOPIC, PROTOBUF, RIG_ATTACHMENT};
 use crate::rig_file::{ConfigError, RigConfig};
 use crate::stream::ImuSample;

@@ -204,7 +204,9 @@ pub fn decode_imu(data: &[u8], log_time: u64) -> Result<ImuSample, String> {
     }
     let stamp = sec as u64 * 1_000_000_000 + u64::from(nanosec);
     if stamp != log_time {
-        return Err(format!("its header.stamp {stamp} ns differs from its log time"));
+        return Err(format!(
+            "its header.stamp {stamp} ns differs from its log time"
+        ));
     }
     let len = r.u32("header.frame_id length")? as usize;
     let frame = r.take(len, "header.frame_id")?;
@@ -303,7 +305,10 @@ mod tests {
         huge[12..16].copy_from_slice(&u32::MAX.to_le_bytes());
         assert!(decode_imu(&huge, 12_345_678_901).is_err());
         for n in 0..good.len() {
-            assert!(decode_imu(&good[..n], 12_345_678_901).is_err(), "prefix {n}");
+            assert!(
+                decode_imu(&good[..n], 12_345_678_901).is_err(),
+                "prefix {n}"
+            );
         }
         let mut nan = good.clone();
         let at = 4 + 16 + 32 + 72;

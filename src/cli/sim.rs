@@ -44,12 +44,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::bag::{BagChannels, BagWriter, ImuCovariance};
 use crate::config::{rows_of, Rig, RigConfig};
-use crate::rig_file::ImuMount;
-use crate::sim::imu::{synthesize, ImuNoise, ImuSpec};
 use crate::pipeline::TumWriter;
+use crate::rig_file::ImuMount;
 use crate::sim::aggressive::Aggressive;
 use crate::sim::flight::Flight;
 use crate::sim::hallway::Hallway;
+use crate::sim::imu::{synthesize, ImuNoise, ImuSpec};
 use crate::sim::render::{RenderOptions, Renderer, Scene, BUILTIN_FPS, BUILTIN_FRAMES};
 use crate::sim::texture::{write_png_mono8, Texture};
 use crate::sim::trajectory::{
@@ -151,7 +151,9 @@ fn imu_spec(args: &SimArgs, rig: &RigConfig) -> Result<Option<ImuSpec>, CliError
     };
     let r_rig_imu = match (&args.imu_rotation, &rig.imu, &args.mount) {
         (Some(q), _, _) => parse_mount(q)
-            .map_err(|_| format!("--imu-rotation {q}: expected `qw,qx,qy,qz`, four numbers of a rotation"))?
+            .map_err(|_| {
+                format!("--imu-rotation {q}: expected `qw,qx,qy,qz`, four numbers of a rotation")
+            })?
             .to_rotation_matrix(),
         (None, Some(mount), _) => mount.r_rig_imu(),
         (None, None, Some(m)) => parse_mount(m)?.to_rotation_matrix().transpose(),
@@ -201,7 +203,11 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
         None => RigConfig::builtin_uav(),
     };
     let is_bag = args.out.extension().is_some_and(|e| e == "mcap");
-    let imu = if is_bag { imu_spec(args, &rig_cfg)? } else { None };
+    let imu = if is_bag {
+        imu_spec(args, &rig_cfg)?
+    } else {
+        None
+    };
     if let Some(spec) = &imu {
         rig_cfg.imu = Some(ImuMount {
             rotation_rig_imu: rows_of(&spec.r_rig_imu),
@@ -232,12 +238,7 @@ pub fn run(args: &SimArgs) -> Result<u64, CliError> {
     // (stamps past the last frame set are not written).
     let last_frame_s = (frames - 1) as f64 / args.fps;
     let imu_samples = match &imu {
-        Some(spec) => synthesize(
-            &*flight,
-            spec,
-            0.0,
-            last_frame_s + spec.time_offset_s.abs(),
-        ),
+        Some(spec) => synthesize(&*flight, spec, 0.0, last_frame_s + spec.time_offset_s.abs()),
         None => Vec::new(),
     };
     let mut imu_next = 0usize;

@@ -38,8 +38,11 @@
 //! The residual of a measurement is the angle of `A^T X B X^T`; the report
 //! gives its RMS per camera and pooled over all cameras.
 //!
-//! 5. **IMU.** When the frame sets carry IMU samples, the reference camera's
-//!    motions (their frame times and `A`) and the samples are handed to
+//! 5. **IMU.** When the frame sets carry IMU samples, every motion's rig
+//!    rotation `A` is estimated again from all cameras' bearings in the rig
+//!    frame (by the rotations just calibrated: a spherical camera, free of a
+//!    narrow camera's translation-rotation ambiguity), and the motions
+//!    (their frame times and `A`) and the samples are handed to
 //!    [`calibrate_imu`](super::calibrate_imu), which finds `R_rig_imu`, the
 //!    camera-IMU time offset and the gyro bias from the same `AX = XB`
 //!    ([`CalibrationReport::imu`]; a failure there is reported in
@@ -58,9 +61,7 @@ use crate::geometry::{rotation_angle_between_deg, EstimateError};
 use crate::rig_file::{rows_of, RigConfig};
 use crate::track::{TrackError, Tracker, TrackerOptions};
 
-use super::calibrate_imu::{
-    calibrate_imu, ImuCalibrateOptions, ImuCalibration, VisionMotion,
-};
+use super::calibrate_imu::{calibrate_imu, ImuCalibrateOptions, ImuCalibration, VisionMotion};
 use super::{FrameSource, SourceError};
 use crate::rig_file::ImuMount;
 use crate::stream::ImuSample;
@@ -286,9 +287,10 @@ impl CalibrationReport {
                         .join("; ")
                 ));
             }
-            (None, Some(e)) => {
-                s.push_str(&format!("imu: {} samples, not calibrated: {e}\n", self.imu_samples))
-            }
+            (None, Some(e)) => s.push_str(&format!(
+                "imu: {} samples, not calibrated: {e}\n",
+                self.imu_samples
+            )),
             (None, None) => {}
         }
         s
@@ -356,6 +358,51 @@ impl CameraState {
     }
 }
 
+/// One camera's bearings matched over a motion: `(start, end)`, camera frame.
+type CameraMatches = (Vec<Vector3<f64>>, Vec<Vector3<f64>>);
+
+/// Step 5's vision rotations: each motion's rig rotation `R_c_s` estimated
+/// from every camera's bearings at once, rotated into the rig frame by the
+/// calibrated `R_rig_cam` (the spherical camera of the paper), which a
+/// single narrow camera cannot match: its rotation estimate is biased by
+/// the translation-rotation ambiguity, and the gyro has no such bias. A
+/// motion whose rig estimate fails keeps camera 0's rotation.
+fn rig_rotations(
+    motions: &[VisionMotion],
+    bearings: &[Vec<CameraMatches>],
+    r_rig_cams: &[Rotation3<f64>],
+    focal_px: f64,
+    opts: &CalibrateOptions,
+) -> Vec<VisionMotion> {
+    let ransac = RansacOptions {
+        max_iterations: 2000,
+        final_iterations: 20,
+        ..RansacOptions::default()
+    }
+    .with_threshold_px(opts.ransac_threshold_px, focal_px)
+    .with_seed(opts.seed ^ 0x1bad);
+    let mut estimator = CentralRelposeEstimator::new(ransac);
+    let (mut b_1, mut b_2) = (Vec::new(), Vec::new());
+    motions
+        .iter()
+        .zip(bearings)
+        .map(|(m, per_camera)| {
+            b_1.clear();
+            b_2.clear();
+            for ((s, c), r) in per_camera.iter().zip(r_rig_cams) {
+                b_1.extend(s.iter().map(|b| r * b));
+                b_2.extend(c.iter().map(|b| r * b));
+            }
+            let r_rig_c0 = r_rig_cams[0];
+            let a_rig = match estimator.estimate(&b_1, &b_2) {
+                Ok(e) => e.pose.rotation,
+                Err(_) => r_rig_c0 * m.r_c0 * r_rig_c0.transpose(),
+            };
+            VisionMotion { r_c0: a_rig, ..*m }
+        })
+        .collect()
+}
+
 /// Calibrates the rotations of `rig`'s cameras from the frame sets of
 /// `source` (module doc). `rig` supplies the intrinsics, and camera 0's
 /// rotation (the reference); the other rotations are not used.
@@ -405,6 +452,9 @@ pub fn calibrate(
     let mut motion_angle_sum = 0.0;
     let mut starts: Vec<Start> = Vec::new();
     let mut vision_motions: Vec<VisionMotion> = Vec::new();
+    // Per motion with IMU samples: every camera's matched bearings, for the
+    // rig rotation of step 5.
+    let mut motion_bearings: Vec<Vec<CameraMatches>> = Vec::new();
     let mut imu: Vec<ImuSample> = Vec::new();
 
     let mut frame = 0u64;
@@ -465,6 +515,17 @@ pub fn calibrate(
                 t_end_ns: set.timestamp_ns,
                 r_c0: a,
             });
+            if !imu.is_empty() {
+                let per_camera = cams
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(k, cam)| {
+                        cam.matches(&start.cameras[k], &now[k]);
+                        (cam.b_1.clone(), cam.b_2.clone())
+                    })
+                    .collect();
+                motion_bearings.push(per_camera);
+            }
             for k in 1..ncam {
                 let Some(b) = cams[k].rotation(&start.cameras[k], &now[k], opts.min_tracks) else {
                     continue;
@@ -532,7 +593,11 @@ pub fn calibrate(
     let (imu_cal, imu_error) = if imu.is_empty() {
         (None, None)
     } else {
-        match calibrate_imu(&vision_motions, &imu, &r_rig_c0, &opts.imu) {
+        let r_rig_cams: Vec<Rotation3<f64>> = cameras.iter().map(|c| c.r_rig_cam).collect();
+        let focal = 0.5 * (rig.cameras[0].model.fx + rig.cameras[0].model.fy);
+        let rig_motions =
+            rig_rotations(&vision_motions, &motion_bearings, &r_rig_cams, focal, opts);
+        match calibrate_imu(&rig_motions, &imu, &Rotation3::identity(), &opts.imu) {
             Ok(c) => (Some(c), None),
             Err(e) => (None, Some(e.to_string())),
         }

@@ -23,15 +23,32 @@
 //! # Solution
 //! For a candidate offset `d`:
 //! 1. `X` from Park-Martin's closed form on `(A_i, B_i(d, b))`
-//!    ([`hand_eye_rotation_park_martin`]);
+//!    ([`hand_eye_rotation_park_martin`]), over the motions that pass the
+//!    conjugacy check `|angle(A_i) - angle(B_i)| <= max_angle_mismatch_deg`
+//!    (it needs no `X`), then over those whose residual is also below
+//!    `max_residual_deg` (failed vision estimates out);
 //! 2. the bias, by Gauss-Newton on `X^T A_i X = Exp(b T_i) B_i(d, 0)` to
 //!    first order: `b = sum_i T_i Log(X^T A_i X B_i^T) / sum_i T_i^2` with
 //!    `T_i = t_c - t_s` (the residual is re-evaluated with `B_i(d, b)`
 //!    integrated anew, so the update is exact to second order), then `X`
-//!    again; three rounds;
-//! 3. the cost `C(d) = sum_i rho(|Log(A_i^T X B_i X^T)|)` with a Huber
-//!    `rho` (threshold `huber_deg`), robust to the few failed vision
-//!    estimates.
+//!    again; four rounds;
+//! 3. the cost `C(d) = sum_i rho(|Log(A_i^T X B_i X^T)|)` over every motion,
+//!    with a Huber `rho` (threshold `huber_deg`), robust to the few failed
+//!    vision estimates.
+//!
+//! The vision rotations `A` come from every camera at once (the caller,
+//! [`super::calibrate`]): a single narrow camera's rotation is biased by the
+//! translation-rotation ambiguity, which the gyro does not share (measured:
+//! 2 deg RMS residual and 16 deg error from camera 0 alone on the built-in
+//! flight, 0.01 deg and 0.3 deg from the rig).
+//!
+//! # Observability
+//! The offset is seen through the change of the rotation rate over a
+//! motion (`B(d) ~ Exp(omega(t_c) d) B(0) Exp(-omega(t_s) d)`): the smooth
+//! built-in loop, nearly constant in rate, leaves it to a few ms; the
+//! aggressive flight's yaw bursts and vibration fix it within 0.3 ms. A
+//! constant bias and a tilt of `X` look alike when the rotation rate is
+//! constant about one axis, and are separated by varied rotation axes.
 //!
 //! `d` minimises `C(d)`: a grid over `[-max_offset_ms, +max_offset_ms]` at
 //! `grid_step_ms`, then a golden-section search in the bracket of the best
@@ -60,6 +77,13 @@ pub struct ImuCalibrateOptions {
     pub huber_deg: f64,
     /// Fewest usable motions.
     pub min_motions: usize,
+    /// Largest `|angle(A) - angle(B)|` of a motion used to solve for `X`
+    /// and the bias at a candidate offset, degrees (the conjugacy check of
+    /// the cameras' calibration: it needs no `X`).
+    pub max_angle_mismatch_deg: f64,
+    /// Largest residual of a motion used for the second solve of `X` and
+    /// the bias at a candidate offset, degrees.
+    pub max_residual_deg: f64,
 }
 
 impl Default for ImuCalibrateOptions {
@@ -69,6 +93,8 @@ impl Default for ImuCalibrateOptions {
             grid_step_ms: 1.0,
             huber_deg: 0.3,
             min_motions: 10,
+            max_angle_mismatch_deg: 1.0,
+            max_residual_deg: 1.0,
         }
     }
 }
@@ -187,6 +213,8 @@ struct Problem {
     t_s: Vec<f64>,
     t_c: Vec<f64>,
     huber_rad: f64,
+    max_mismatch_rad: f64,
+    max_residual_rad: f64,
 }
 
 /// One candidate offset's solution.
@@ -219,14 +247,47 @@ impl Problem {
         }
     }
 
-    /// Steps 1-3 of the module doc at offset `d_s` (seconds).
+    /// Park-Martin on the motions of `keep`.
+    fn closed_form(
+        &self,
+        b: &[Rotation3<f64>],
+        keep: &[bool],
+    ) -> Result<Rotation3<f64>, EstimateError> {
+        let (mut a_in, mut b_in) = (Vec::with_capacity(b.len()), Vec::with_capacity(b.len()));
+        for ((ai, bi), &k) in self.a.iter().zip(b).zip(keep) {
+            if k {
+                a_in.push(*ai);
+                b_in.push(*bi);
+            }
+        }
+        hand_eye_rotation_park_martin(&a_in, &b_in)
+    }
+
+    /// Steps 1-3 of the module doc at offset `d_s` (seconds). `X` and the
+    /// bias are solved on the motions that pass the conjugacy check, then
+    /// again on those whose residual is below `max_residual_deg`; the cost
+    /// sums every motion.
     fn solve_at(&self, d_s: f64) -> Result<Solution, EstimateError> {
         let mut bias = Vector3::zeros();
         let mut b = self.rotations_b(d_s, &bias);
-        let mut x = hand_eye_rotation_park_martin(&self.a, &b)?;
-        for _ in 0..3 {
+        let mut keep: Vec<bool> = self
+            .a
+            .iter()
+            .zip(&b)
+            .map(|(ai, bi)| (ai.angle() - bi.angle()).abs() <= self.max_mismatch_rad)
+            .collect();
+        let mut x = self.closed_form(&b, &keep)?;
+        for round in 0..4 {
+            if round == 1 {
+                for (k, (ai, bi)) in keep.iter_mut().zip(self.a.iter().zip(&b)) {
+                    *k = *k && Self::residual(ai, &x, bi) <= self.max_residual_rad;
+                }
+            }
             let (mut num, mut den) = (Vector3::zeros(), 0.0);
             for (i, (ai, bi)) in self.a.iter().zip(&b).enumerate() {
+                if !keep[i] {
+                    continue;
+                }
                 let big_t = self.t_c[i] - self.t_s[i];
                 let e = (x.transpose() * ai * x * bi.transpose()).scaled_axis();
                 // Huber weight on the bias step too.
@@ -242,7 +303,7 @@ impl Problem {
                 bias += num / den;
             }
             b = self.rotations_b(d_s, &bias);
-            x = hand_eye_rotation_park_martin(&self.a, &b)?;
+            x = self.closed_form(&b, &keep)?;
         }
         let cost = self
             .a
@@ -277,6 +338,8 @@ pub fn calibrate_imu(
         t_s: Vec::new(),
         t_c: Vec::new(),
         huber_rad: opts.huber_deg.to_radians(),
+        max_mismatch_rad: opts.max_angle_mismatch_deg.to_radians(),
+        max_residual_rad: opts.max_residual_deg.to_radians(),
         gyro,
     };
     for m in motions {
@@ -433,7 +496,12 @@ mod tests {
         let m = motions(&flight, &r_rig_c0, 0.02);
         let cal = calibrate_imu(&m, &samples, &r_rig_c0, &ImuCalibrateOptions::default()).unwrap();
         let bias_err = (cal.gyro_bias_rad_s - b_true).norm().to_degrees();
-        assert!(bias_err < 0.02, "bias error {bias_err} deg/s, {:?} vs {:?}", cal.gyro_bias_rad_s, b_true);
+        assert!(
+            bias_err < 0.02,
+            "bias error {bias_err} deg/s, {:?} vs {:?}",
+            cal.gyro_bias_rad_s,
+            b_true
+        );
         let rot_err = (cal.r_rig_imu.transpose() * r_rig_imu).angle().to_degrees();
         assert!(
             (cal.time_offset_ms - 5.0).abs() < 0.2,

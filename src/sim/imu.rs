@@ -288,7 +288,7 @@ mod tests {
         assert!((n.accel_noise_density - 9.8067e-4).abs() < 1e-8);
         let (g, a) = n.sample_variances(200.0);
         assert!((g.sqrt() - 1.3963e-4 * 200f64.sqrt()).abs() < 1e-7);
-        assert!((a - 200.0 * 9.8067e-4f64.powi(2)).abs() < 1e-9);
+        assert!((a / (200.0 * 9.80665e-4f64.powi(2)) - 1.0).abs() < 1e-9);
     }
 
     #[test]

@@ -344,10 +344,8 @@ fn a_cut_off_bag_keeps_its_imu_and_damage_never_panics() {
         for mode in [Recovery::Strict, Recovery::Salvage] {
             if let Ok(r) = BagReader::open_with(&damaged, mode) {
                 if let Ok(sets) = r.frame_sets() {
-                    for item in sets.take(100) {
-                        if let Ok(set) = item {
-                            assert!(set.imu.iter().all(ImuSample::is_finite));
-                        }
+                    for set in sets.take(100).flatten() {
+                        assert!(set.imu.iter().all(ImuSample::is_finite));
                     }
                 }
             }

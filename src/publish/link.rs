@@ -316,6 +316,68 @@ impl Framer {
 /// What the link thread does with a received message: optionally answer.
 pub type Handler = Box<dyn FnMut(&MavHeader, &MavMessage) -> Option<MavMessage> + Send>;
 
+/// Messages a [`LinkClient`] sends from the link thread in one call (at
+/// most [`Outbox::CAPACITY`]; beyond it they are dropped and counted).
+pub struct Outbox {
+    msgs: [Option<MavMessage>; Outbox::CAPACITY],
+    len: usize,
+    overflow: u64,
+}
+
+impl Default for Outbox {
+    fn default() -> Self {
+        Self {
+            msgs: [const { None }; Outbox::CAPACITY],
+            len: 0,
+            overflow: 0,
+        }
+    }
+}
+
+impl Outbox {
+    pub const CAPACITY: usize = 4;
+
+    /// Queues `msg` for the port (false, counted, when full).
+    pub fn push(&mut self, msg: MavMessage) -> bool {
+        if self.len == Self::CAPACITY {
+            self.overflow += 1;
+            return false;
+        }
+        self.msgs[self.len] = Some(msg);
+        self.len += 1;
+        true
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Takes the queued messages out, oldest first.
+    pub fn drain(&mut self) -> impl Iterator<Item = MavMessage> + '_ {
+        let n = std::mem::take(&mut self.len);
+        self.msgs[..n].iter_mut().filter_map(Option::take)
+    }
+}
+
+/// What runs on the link thread: every received message, and a periodic
+/// tick (at least every few milliseconds) to send requests of its own.
+pub trait LinkClient: Send {
+    fn on_message(&mut self, header: &MavHeader, msg: &MavMessage, out: &mut Outbox);
+    fn tick(&mut self, _now: Instant, _out: &mut Outbox) {}
+}
+
+impl LinkClient for Handler {
+    fn on_message(&mut self, header: &MavHeader, msg: &MavMessage, out: &mut Outbox) {
+        if let Some(r) = self(header, msg) {
+            out.push(r);
+        }
+    }
+}
+
 /// Settings of a link.
 #[derive(Debug, Clone, Copy)]
 pub struct LinkOptions {
@@ -502,6 +564,15 @@ impl Link {
     /// Opens the port (a missing serial device or an unbindable address is
     /// an error naming it) and starts the link thread.
     pub fn open(url: &LinkUrl, opts: LinkOptions, handler: Handler) -> Result<Self, PublishError> {
+        Self::open_client(url, opts, Box::new(handler))
+    }
+
+    /// [`open`](Self::open) with a [`LinkClient`] (messages and ticks).
+    pub fn open_client(
+        url: &LinkUrl,
+        opts: LinkOptions,
+        client: Box<dyn LinkClient>,
+    ) -> Result<Self, PublishError> {
         let port = Port::open(url)?;
         let (tx, rx) = bounded::<Frame>(opts.queue.max(1));
         let stats = Arc::new(LinkStats::default());
@@ -519,7 +590,8 @@ impl Link {
             stats: stats.clone(),
             encoder: encoder.clone(),
             stop: stop.clone(),
-            handler,
+            client,
+            outbox: Outbox::default(),
             opts,
             backoff: opts.reconnect_min,
             next_attempt: Instant::now(),
@@ -609,7 +681,8 @@ struct LinkThread {
     stats: Arc<LinkStats>,
     encoder: Arc<Encoder>,
     stop: Arc<AtomicBool>,
-    handler: Handler,
+    client: Box<dyn LinkClient>,
+    outbox: Outbox,
     opts: LinkOptions,
     backoff: Duration,
     next_attempt: Instant,
@@ -647,6 +720,8 @@ impl LinkThread {
                 }
             }
             self.poll_reads(&mut framer, &mut rbuf);
+            self.client.tick(Instant::now(), &mut self.outbox);
+            self.send_outbox();
         }
         if let Some(Port::Serial(p)) = self.port.as_mut() {
             let _ = p.flush();
@@ -712,22 +787,25 @@ impl LinkThread {
                     return;
                 }
             };
-            let mut replies: [Option<MavMessage>; 4] = [None, None, None, None];
-            let mut nreplies = 0usize;
-            let handler = &mut self.handler;
+            let client = &mut self.client;
+            let outbox = &mut self.outbox;
             framer.push(&rbuf[..n], &self.stats, &mut |h, m| {
-                if let Some(r) = handler(&h, &m) {
-                    if nreplies < replies.len() {
-                        replies[nreplies] = Some(r);
-                        nreplies += 1;
-                    }
-                }
+                client.on_message(&h, &m, outbox);
             });
-            for r in replies.iter().take(nreplies).flatten() {
-                if let Ok(f) = self.encoder.encode(r) {
-                    self.write(&f);
-                }
-            }
+            self.send_outbox();
+        }
+    }
+
+    fn send_outbox(&mut self) {
+        if self.outbox.is_empty() {
+            return;
+        }
+        let mut frames = [None; Outbox::CAPACITY];
+        for (slot, m) in frames.iter_mut().zip(self.outbox.drain()) {
+            *slot = self.encoder.encode(&m).ok();
+        }
+        for f in frames.iter().flatten() {
+            self.write(f);
         }
     }
 }

@@ -71,9 +71,11 @@ use mavlink::ardupilotmega::{
     MavAutopilot, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState, MavType,
     HEARTBEAT_DATA, ODOMETRY_DATA, TIMESYNC_DATA, VISION_POSITION_ESTIMATE_DATA,
 };
+use mavlink::MavHeader;
 use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use super::link::{Handler, Link, LinkOptions, LinkStatsSnapshot, LinkUrl};
+use super::autopilot_rx::{AutopilotRx, ImuReceiver, ImuStatus};
+use super::link::{Handler, Link, LinkClient, LinkOptions, LinkStatsSnapshot, LinkUrl, Outbox};
 use super::{MavlinkConfig, PublishError};
 use crate::stream::monotonic_ns;
 use crate::stream::{PoseEstimate, PoseSink, PoseStatus, SinkError};
@@ -408,6 +410,8 @@ pub struct MavlinkSink {
     last_good: Option<Instant>,
     prev: Option<PrevPose>,
     stats: MavlinkSinkStats,
+    imu: Option<ImuReceiver>,
+    imu_status: Option<ImuStatus>,
 }
 
 impl std::fmt::Debug for MavlinkSink {
@@ -438,6 +442,17 @@ impl MavlinkSink {
         })?;
         let timesync = Arc::new(TimeSync::default());
         let handler = timesync_handler(timesync.clone(), cfg.system_id, cfg.component_id, clock_ns);
+        let (imu_rx, imu) = if cfg.imu.enabled {
+            let (rx, r) = AutopilotRx::new(&cfg.imu, (cfg.system_id, cfg.component_id), clock_ns);
+            (Some(rx), Some(r))
+        } else {
+            (None, None)
+        };
+        let imu_status = imu.as_ref().map(|r| r.status());
+        let client = SinkClient {
+            timesync: handler,
+            imu: imu_rx,
+        };
         let opts = LinkOptions {
             system_id: cfg.system_id,
             component_id: cfg.component_id,
@@ -445,7 +460,7 @@ impl MavlinkSink {
             reconnect_min: Duration::from_secs_f64(cfg.reconnect_min_s),
             reconnect_max: Duration::from_secs_f64(cfg.reconnect_max_s),
         };
-        let link = Link::open(&parsed, opts, handler)?;
+        let link = Link::open_client(&parsed, opts, Box::new(client))?;
         Ok(Self {
             link,
             cfg: cfg.clone(),
@@ -457,7 +472,20 @@ impl MavlinkSink {
             last_good: None,
             prev: None,
             stats: MavlinkSinkStats::default(),
+            imu,
+            imu_status,
         })
+    }
+
+    /// The autopilot's IMU samples for the pipeline's frame sets (once: one
+    /// consumer), when `[publish.mavlink.imu] enabled`.
+    pub fn take_imu(&mut self) -> Option<ImuReceiver> {
+        self.imu.take()
+    }
+
+    /// The autopilot IMU's state and counters, when enabled.
+    pub fn imu_status(&self) -> Option<ImuStatus> {
+        self.imu_status.clone()
     }
 
     pub fn stats(&self) -> MavlinkSinkStats {
@@ -475,7 +503,7 @@ impl MavlinkSink {
     /// `usec` of a pose timestamp (module doc: Time).
     pub fn usec(&self, timestamp_ns: u64) -> u64 {
         let mut t = timestamp_ns as i64;
-        if self.timesync.converged.load(Ordering::Relaxed) {
+        if self.cfg.timesync && self.timesync.converged.load(Ordering::Relaxed) {
             t = t.saturating_add(self.timesync.offset_ns.load(Ordering::Relaxed));
         }
         (t.max(0) as u64) / 1000
@@ -492,6 +520,28 @@ impl MavlinkSink {
         self.link
             .send(msg)
             .map_err(|e| SinkError::Other(e.to_string()))
+    }
+}
+
+/// What the link thread runs: the TIMESYNC handler and, when enabled, the
+/// autopilot IMU's receiver (which also sends the TIMESYNC requests).
+struct SinkClient {
+    timesync: Handler,
+    imu: Option<AutopilotRx>,
+}
+
+impl LinkClient for SinkClient {
+    fn on_message(&mut self, header: &MavHeader, msg: &MavMessage, out: &mut Outbox) {
+        self.timesync.on_message(header, msg, out);
+        if let Some(imu) = self.imu.as_mut() {
+            imu.on_message(header, msg, out);
+        }
+    }
+
+    fn tick(&mut self, now: Instant, out: &mut Outbox) {
+        if let Some(imu) = self.imu.as_mut() {
+            imu.tick(now, out);
+        }
     }
 }
 
@@ -571,7 +621,11 @@ impl PoseSink for MavlinkSink {
             self.stats.heartbeats += 1;
         }
         let ts_period = Duration::from_secs_f64(self.cfg.timesync_interval_s);
-        if self.cfg.timesync && self.last_timesync.is_none_or(|t| now - t >= ts_period) {
+        // With the IMU on, the link thread sends the requests (imu.timesync_hz).
+        if self.cfg.timesync
+            && !self.cfg.imu.enabled
+            && self.last_timesync.is_none_or(|t| now - t >= ts_period)
+        {
             self.send(&MavMessage::TIMESYNC(TIMESYNC_DATA {
                 tc1: 0,
                 ts1: (self.clock_ns)() as i64,

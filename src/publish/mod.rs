@@ -23,13 +23,18 @@
 //! to scale until a metric source is added, and the pose's scale-unobserved
 //! status bit says when not even the structure carries it forward.
 
+pub mod autopilot_rx;
 pub mod ipc;
 pub mod link;
 pub mod mavlink;
 pub mod rig_pose;
+pub mod timesync;
 
 use serde::{Deserialize, Serialize};
 
+pub use autopilot_rx::{
+    AutopilotAttitude, AutopilotImuConfig, ImuFillSource, ImuReceiver, ImuState, ImuStatus,
+};
 pub use ipc::{IpcSink, IpcState, IpcStatus, IpcSubscriber};
 pub use link::{Link, LinkStats, LinkUrl};
 pub use mavlink::{MavlinkSink, MountFrames};
@@ -124,6 +129,8 @@ pub struct MavlinkConfig {
     pub rotation_body_rig: [[f64; 3]; 3],
     /// Rig origin (camera 0) in the body frame, metres.
     pub translation_body_rig_m: [f64; 3],
+    /// `[publish.mavlink.imu]`: the autopilot's IMU on this link.
+    pub imu: AutopilotImuConfig,
 }
 
 impl Default for MavlinkConfig {
@@ -143,6 +150,7 @@ impl Default for MavlinkConfig {
             reconnect_max_s: 2.0,
             rotation_body_rig: [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
             translation_body_rig_m: [0.0; 3],
+            imu: AutopilotImuConfig::default(),
         }
     }
 }
@@ -219,8 +227,51 @@ impl PublishConfig {
                 "expected a finite offset in metres",
             );
         }
+        if let Err((k, msg)) = m.imu.validate() {
+            return Err((format!("publish.mavlink.imu.{k}"), msg.to_string()));
+        }
         Ok(())
     }
+}
+
+/// What [`publishers`] opened.
+pub struct Publishers {
+    pub sinks: Vec<Box<dyn PoseSink + Send>>,
+    /// The iceoryx2 publisher's state (`off` when not switched on).
+    pub ipc: IpcStatus,
+    /// The autopilot's IMU, when MAVLink is on with `imu.enabled`.
+    pub imu: Option<ImuReceiver>,
+    pub imu_status: Option<ImuStatus>,
+}
+
+/// [`sinks_with_status`], and the autopilot's IMU from the MAVLink link
+/// (for [`ImuFillSource`] and the health line).
+pub fn publishers(
+    cfg: &PublishConfig,
+    mavlink_url: Option<&str>,
+    ipc: bool,
+) -> Result<Publishers, PublishError> {
+    let mut sinks: Vec<Box<dyn PoseSink + Send>> = Vec::new();
+    let mut status = IpcStatus::new();
+    if ipc || cfg.ipc.enabled {
+        let sink = IpcSink::open_or_degraded(&cfg.ipc)?;
+        status = sink.status();
+        sinks.push(Box::new(sink));
+    }
+    let url = mavlink_url.unwrap_or(cfg.mavlink.url.as_str());
+    let (mut imu, mut imu_status) = (None, None);
+    if !url.is_empty() {
+        let mut sink = MavlinkSink::open(&cfg.mavlink, url)?;
+        imu = sink.take_imu();
+        imu_status = sink.imu_status();
+        sinks.push(Box::new(sink));
+    }
+    Ok(Publishers {
+        sinks,
+        ipc: status,
+        imu,
+        imu_status,
+    })
 }
 
 /// The publishers switched on by the config or the command line:
@@ -247,18 +298,7 @@ pub fn sinks_with_status(
     mavlink_url: Option<&str>,
     ipc: bool,
 ) -> Result<(Vec<Box<dyn PoseSink + Send>>, IpcStatus), PublishError> {
-    let mut out: Vec<Box<dyn PoseSink + Send>> = Vec::new();
-    let mut status = IpcStatus::new();
-    if ipc || cfg.ipc.enabled {
-        let sink = IpcSink::open_or_degraded(&cfg.ipc)?;
-        status = sink.status();
-        out.push(Box::new(sink));
-    }
-    let url = mavlink_url.unwrap_or(cfg.mavlink.url.as_str());
-    if !url.is_empty() {
-        out.push(Box::new(MavlinkSink::open(&cfg.mavlink, url)?));
-    }
-    Ok((out, status))
+    publishers(cfg, mavlink_url, ipc).map(|p| (p.sinks, p.ipc))
 }
 
 #[cfg(test)]

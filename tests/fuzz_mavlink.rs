@@ -6,7 +6,8 @@
 //! As for the bag and the configuration: a coverage-guided fuzzer needs nightly and open-ended
 //! time, CI has stable Rust and a budget, so this is a seeded, bounded `proptest` run. Each
 //! case builds a stream of valid MAVLink 2 and MAVLink 1 frames (TIMESYNC, HEARTBEAT,
-//! ATTITUDE, with realistic fields), interleaves random garbage (which contains fake start
+//! ATTITUDE, and the autopilot IMU's HIGHRES_IMU, SCALED_IMU, RAW_IMU, ATTITUDE_QUATERNION,
+//! with realistic fields), interleaves random garbage (which contains fake start
 //! bytes 0xFD/0xFE about one byte in 128), mutates some frames (bit flips, truncation), and
 //! feeds it in random chunk sizes, as a serial port delivers it. Properties:
 //! - no panic, no hang (the framer's buffer is a fixed array: its memory cannot grow);
@@ -15,8 +16,12 @@
 //! - a mutated frame is never delivered as something else (CRC with CRC_EXTRA);
 //! - the counters add up: garbage bytes are counted.
 //!
-//! Cases run in CI: 1000 framer cases and one 3000-datagram run (2000 datagrams/s) through a
-//! live `udpin` link.
+//! The IMU receiver gets the delivered frames, and a second property feeds it IMU messages
+//! with arbitrary bit patterns (NaN, infinities, huge values, any timestamps): no panic, and
+//! every sample it queues is finite, within range and later than the one before.
+//!
+//! Cases run in CI: 1000 framer cases, 300 IMU-value cases, and one 3000-datagram run
+//! (2000 datagrams/s) through a live `udpin` link.
 //! `PROPTEST_CASES` overrides the framer count.
 
 use std::cell::Cell;
@@ -26,17 +31,20 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use mavlink::ardupilotmega::{
-    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_DATA, HEARTBEAT_DATA,
-    TIMESYNC_DATA,
+    HighresImuUpdatedFlags, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType,
+    ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA, HEARTBEAT_DATA, HIGHRES_IMU_DATA, RAW_IMU_DATA,
+    SCALED_IMU_DATA, TIMESYNC_DATA,
 };
 use mavlink::{MavHeader, MavlinkVersion};
 use proptest::prelude::*;
 use proptest::test_runner::{Config as PtConfig, RngAlgorithm, TestRng, TestRunner};
-use spherevo::publish::link::{Framer, LinkOptions};
+use spherevo::publish::autopilot_rx::{AutopilotRx, MAX_ACCEL_M_S2, MAX_GYRO_RAD_S};
+use spherevo::publish::link::{Framer, LinkClient, LinkOptions, Outbox};
+use spherevo::publish::AutopilotImuConfig;
 use spherevo::publish::{Link, LinkStats, LinkUrl};
 
 fn message(kind: u8, k: u32) -> MavMessage {
-    match kind % 3 {
+    match kind % 7 {
         0 => MavMessage::TIMESYNC(TIMESYNC_DATA {
             tc1: 0,
             ts1: 1_000_000 + i64::from(k),
@@ -49,6 +57,37 @@ fn message(kind: u8, k: u32) -> MavMessage {
             base_mode: MavModeFlag::empty(),
             system_status: MavState::MAV_STATE_ACTIVE,
             mavlink_version: 3,
+        }),
+        3 => MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
+            time_usec: 1_000 * u64::from(k),
+            xacc: 0.1,
+            yacc: -0.2,
+            zacc: -9.8,
+            xgyro: 0.01 * k as f32,
+            ygyro: 0.5,
+            zgyro: -1.0,
+            fields_updated: HighresImuUpdatedFlags::from_bits_retain(0x3F),
+            ..Default::default()
+        }),
+        4 => MavMessage::SCALED_IMU(SCALED_IMU_DATA {
+            time_boot_ms: k,
+            xacc: 12,
+            zacc: -1001,
+            xgyro: k as i16,
+            ..Default::default()
+        }),
+        5 => MavMessage::RAW_IMU(RAW_IMU_DATA {
+            time_usec: 500 * u64::from(k),
+            zacc: -998,
+            zgyro: 300,
+            ..Default::default()
+        }),
+        6 => MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            time_boot_ms: k,
+            q1: 1.0,
+            q4: 0.01 * k as f32,
+            yawspeed: 0.2,
+            ..Default::default()
         }),
         _ => MavMessage::ATTITUDE(ATTITUDE_DATA {
             time_boot_ms: k,
@@ -157,12 +196,17 @@ fn framer_recovers_every_intact_frame_from_garbage_and_damage() {
                 let stats = LinkStats::default();
                 let mut framer = Framer::default();
                 let mut got: Vec<(u8, MavMessage)> = Vec::new();
+                let (mut imu, _samples) = synced_imu();
+                let mut out = Outbox::default();
                 let mut rest: &[u8] = &stream;
                 let mut c = 0;
                 while !rest.is_empty() {
                     let n = chunk_sizes[c % chunk_sizes.len()].min(rest.len());
                     c += 1;
-                    framer.push(&rest[..n], &stats, &mut |h, m| got.push((h.sequence, m)));
+                    framer.push(&rest[..n], &stats, &mut |h, m| {
+                        imu.on_message(&h, &m, &mut out);
+                        got.push((h.sequence, m))
+                    });
                     rest = &rest[n..];
                 }
                 // Intact frames arrive in order; a damaged frame is never delivered as
@@ -193,6 +237,114 @@ fn framer_recovers_every_intact_frame_from_garbage_and_damage() {
     let (delivered_total, damaged_total) = (delivered_total.get(), damaged_total.get());
     assert!(delivered_total > 1000, "{delivered_total} frames delivered");
     assert!(damaged_total > 100, "{damaged_total} frames damaged");
+}
+
+/// The clock of the IMU tests (constant: round trips of zero length).
+fn fixed_clock() -> u64 {
+    5_000_000_000
+}
+
+/// An IMU receiver whose clock map is set (three TIMESYNC replies: the
+/// autopilot's clock reads ours minus 4 s).
+fn synced_imu() -> (AutopilotRx, spherevo::publish::ImuReceiver) {
+    let (mut imu, rx) = AutopilotRx::new(&AutopilotImuConfig::default(), (1, 197), fixed_clock);
+    let mut out = Outbox::default();
+    let h = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+    for _ in 0..3 {
+        let ts1 = fixed_clock() as i64;
+        let reply = MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: ts1 - 4_000_000_000,
+            ts1,
+            ..Default::default()
+        });
+        imu.on_message(&h, &reply, &mut out);
+    }
+    (imu, rx)
+}
+
+#[test]
+fn imu_receiver_queues_only_finite_plausible_ordered_samples() {
+    let mut runner = seeded(300, 33);
+    let queued_total = Cell::new(0u64);
+    let value = || prop_oneof![any::<u32>().prop_map(f32::from_bits), -40f32..40.0];
+    runner
+        .run(
+            &prop::collection::vec(
+                (
+                    0u8..3,
+                    any::<u64>(),
+                    prop::array::uniform6(value()),
+                    any::<u16>(),
+                    prop::array::uniform6(any::<i16>()),
+                ),
+                1..60,
+            ),
+            |msgs| {
+                let (mut imu, mut rx) = synced_imu();
+                let mut out = Outbox::default();
+                let h = MavHeader {
+                    system_id: 1,
+                    component_id: 1,
+                    sequence: 0,
+                };
+                for (kind, t, v, flags, iv) in &msgs {
+                    let m = match kind {
+                        0 => MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
+                            time_usec: *t % 20_000_000_000,
+                            xacc: v[0],
+                            yacc: v[1],
+                            zacc: v[2],
+                            xgyro: v[3],
+                            ygyro: v[4],
+                            zgyro: v[5],
+                            fields_updated: HighresImuUpdatedFlags::from_bits_retain(*flags),
+                            ..Default::default()
+                        }),
+                        1 => MavMessage::SCALED_IMU(SCALED_IMU_DATA {
+                            time_boot_ms: *t as u32,
+                            xacc: iv[0],
+                            yacc: iv[1],
+                            zacc: iv[2],
+                            xgyro: iv[3],
+                            ygyro: iv[4],
+                            zgyro: iv[5],
+                            ..Default::default()
+                        }),
+                        _ => MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                            time_boot_ms: *t as u32,
+                            q1: v[0],
+                            q2: v[1],
+                            q3: v[2],
+                            q4: v[3],
+                            rollspeed: v[4],
+                            ..Default::default()
+                        }),
+                    };
+                    imu.on_message(&h, &m, &mut out);
+                }
+                let mut samples = Vec::new();
+                rx.fill(u64::MAX, &mut samples);
+                for w in samples.windows(2) {
+                    prop_assert!(w[1].timestamp_ns > w[0].timestamp_ns);
+                }
+                for s in &samples {
+                    prop_assert!(s.is_finite());
+                    prop_assert!(s.gyro_rad_s.norm() <= MAX_GYRO_RAD_S);
+                    prop_assert!(s.accel_m_s2.norm() <= MAX_ACCEL_M_S2);
+                }
+                if let Some(a) = imu.status().attitude() {
+                    prop_assert!(a.q_ned_body.coords.iter().all(|c| c.is_finite()));
+                }
+                queued_total.set(queued_total.get() + samples.len() as u64);
+                Ok(())
+            },
+        )
+        .unwrap();
+    assert!(queued_total.get() > 100, "{} samples queued", queued_total.get());
 }
 
 #[test]

@@ -8,6 +8,11 @@
 //! autopilot, as `[publish.ipc]` and `[publish.mavlink]` configure them
 //! ([`crate::publish::sinks`], the same ones `replay --ipc --mavlink` uses).
 //!
+//! The autopilot's IMU (`[publish.mavlink.imu]`, on by default) comes over
+//! the same MAVLink link: its samples, mapped onto `CLOCK_MONOTONIC` by
+//! TIMESYNC, fill each frame set's `imu` ([`ImuFillSource`]); the health
+//! line says `imu=ok|absent|stale|off`. Without it the run is as before.
+//!
 //! Other sinks: `--tum FILE` (TUM trajectory) and `--pose-log FILE` (one CSV line
 //! per pose: time, sequence, status bits, cameras used, inliers, position;
 //! what the field log and the HIL checks read).
@@ -34,6 +39,7 @@ use crate::config::{Config, Rig};
 use crate::pipeline::{
     Mode, PipelineBuilder, PoseEstimate, PoseSink, PoseStatus, SinkError, TumFileSink,
 };
+use crate::publish::ImuFillSource;
 use crate::service::Service;
 use crate::stream::monotonic_ns;
 
@@ -142,7 +148,7 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         None => None,
     };
     let mut counter = StatusCounter::default();
-    let mut source = CameraSource::start(
+    let source = CameraSource::start(
         &cfg.cameras,
         &cfg.trigger,
         CaptureOptions::from_trigger(&cfg.trigger),
@@ -177,9 +183,15 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         trigger = ?cfg.trigger.mode,
         "spherevo run: starting"
     );
-    let (mut publishers, ipc_status) = crate::publish::sinks_with_status(&cfg.publish, None, false)
+    let opened = crate::publish::publishers(&cfg.publish, None, false)
         .map_err(|e| format!("{}: {e}", args.config.display()))?;
-    service.watch_ipc(ipc_status);
+    let mut publishers = opened.sinks;
+    service.watch_ipc(opened.ipc);
+    if let Some(st) = opened.imu_status.clone() {
+        service.watch_imu(st);
+    }
+    let imu_status = opened.imu_status;
+    let mut source = ImuFillSource::new(source, opened.imu);
     let started = Instant::now();
     let result = {
         let mut sinks: Vec<&mut (dyn PoseSink + Send)> = vec![&mut counter];
@@ -195,6 +207,8 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
         service.run(&mut source, &mut sinks)
     };
     let stopping = Instant::now();
+    let late_imu = source.receiver().map_or(0, |r| r.late());
+    let mut source = source.into_inner();
     source.shutdown();
     done.store(true, Ordering::Relaxed);
     let _ = watcher.join();
@@ -224,6 +238,11 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
             "frames_discarded": assembly.frames_discarded,
         },
         "cameras": cameras.iter().map(|c| c.to_json()).collect::<Vec<_>>(),
+        "imu": imu_status.as_ref().map(|s| serde_json::json!({
+            "state": s.state().as_str(),
+            "stats": s.stats(),
+            "late": late_imu,
+        })),
     });
     println!(
         "run: {} frame sets, {} poses ({} ok, {} degraded, {} lost), {} dropped, {} resets",

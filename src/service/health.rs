@@ -7,11 +7,16 @@
 //! stalled camera shows as `fps=0`), which [`HealthLine::log`] writes as one
 //! `tracing` event (target `spherevo::health`) with the fields
 //! `fps, poses, ok, degraded, lost, inliers, latency_p50_ms, latency_p99_ms,
-//! latency_max_ms, dropped, over_budget, sink_errors, resets, ipc` (dropped,
-//! over_budget and sink_errors in the period; resets in total; `ipc` the
-//! iceoryx2 publisher's state at the end of the period: `ok`, `degraded`
-//! while its service cannot be opened and it retries, `off` when it is not
-//! switched on, see [`crate::publish::ipc`]). In the
+//! latency_max_ms, dropped, over_budget, sink_errors, resets, ipc, imu,
+//! imu_hz` (dropped, over_budget and sink_errors in the period; resets in
+//! total; `ipc` the iceoryx2 publisher's state at the end of the period:
+//! `ok`, `degraded` while its service cannot be opened and it retries, `off`
+//! when it is not switched on, see [`crate::publish::ipc`]; `imu` the
+//! autopilot's IMU over MAVLink: `ok`, `absent` before any sample, `stale`
+//! when samples stopped, `off` when not received, and `imu_hz` the samples
+//! per second accepted in the period, see [`crate::publish::autopilot_rx`]).
+//! When the IMU goes from `ok` to `stale` one warning is logged (and one
+//! info line when it comes back). In the
 //! journal each field is a `FIELD=` of the entry, so
 //! `journalctl -u spherevo -o json` is machine-readable.
 //!
@@ -21,7 +26,7 @@
 use std::time::{Duration, Instant};
 
 use crate::pipeline::{LiveCounters, PoseEstimate, PoseStatus, StageCounters};
-use crate::publish::{IpcState, IpcStatus};
+use crate::publish::{ImuState, ImuStatus, IpcState, IpcStatus};
 
 /// Latency samples kept per period (poses beyond it still count).
 pub const MAX_SAMPLES: usize = 1024;
@@ -55,6 +60,10 @@ pub struct HealthLine {
     pub resets: u32,
     /// The iceoryx2 publisher at the end of the period.
     pub ipc: IpcState,
+    /// The autopilot's IMU at the end of the period.
+    pub imu: ImuState,
+    /// IMU samples accepted per second in the period.
+    pub imu_hz: f64,
 }
 
 impl HealthLine {
@@ -77,14 +86,17 @@ impl HealthLine {
             sink_errors = self.sink_errors,
             resets = self.resets,
             ipc = self.ipc.as_str(),
+            imu = self.imu.as_str(),
+            imu_hz = round2(self.imu_hz),
             "health"
         );
     }
 
-    /// A short summary (systemd `STATUS=`); says `ipc degraded` when so.
+    /// A short summary (systemd `STATUS=`); says `ipc degraded` and `imu
+    /// stale` when so.
     pub fn status_text(&self) -> String {
         format!(
-            "{:.1} fps, {} lost, {} dropped, inliers {:.0}, latency p99 {:.1} ms, resets {}{}{}",
+            "{:.1} fps, {} lost, {} dropped, inliers {:.0}, latency p99 {:.1} ms, resets {}{}{}{}",
             self.fps,
             self.lost,
             self.dropped,
@@ -100,6 +112,11 @@ impl HealthLine {
                 ", ipc degraded"
             } else {
                 ""
+            },
+            match self.imu {
+                ImuState::Stale => ", imu stale",
+                ImuState::Absent => ", imu absent",
+                _ => "",
             }
         )
     }
@@ -124,6 +141,9 @@ pub struct Health {
     resets: u32,
     last: StageCounters,
     ipc: Option<IpcStatus>,
+    imu: Option<ImuStatus>,
+    imu_last_accepted: u64,
+    imu_last_state: ImuState,
 }
 
 impl Health {
@@ -144,7 +164,16 @@ impl Health {
             resets: 0,
             last,
             ipc: None,
+            imu: None,
+            imu_last_accepted: 0,
+            imu_last_state: ImuState::Off,
         }
+    }
+
+    /// Reports this autopilot IMU in every line (`imu`, `imu_hz`).
+    pub fn watch_imu(&mut self, status: ImuStatus) {
+        self.imu_last_accepted = status.stats().accepted;
+        self.imu = Some(status);
     }
 
     /// Reports the state of this iceoryx2 publisher in every line (`ipc`).
@@ -208,6 +237,26 @@ impl Health {
                 self.latencies[((q * n as f64).ceil() as usize).clamp(1, n) - 1]
             }
         };
+        let (imu, imu_hz) = match &self.imu {
+            None => (ImuState::Off, 0.0),
+            Some(st) => {
+                let state = st.state();
+                let accepted = st.stats().accepted;
+                let n = accepted.saturating_sub(self.imu_last_accepted);
+                self.imu_last_accepted = accepted;
+                if self.imu_last_state == ImuState::Ok && state == ImuState::Stale {
+                    tracing::warn!(
+                        "autopilot IMU stopped (no sample within publish.mavlink.imu.stale_after_s); \
+                         running on vision alone"
+                    );
+                } else if self.imu_last_state == ImuState::Stale && state == ImuState::Ok {
+                    tracing::info!("autopilot IMU resumed");
+                }
+                self.imu_last_state = state;
+                let hz = if period_s > 0.0 { n as f64 / period_s } else { 0.0 };
+                (state, hz)
+            }
+        };
         let line = HealthLine {
             period_s,
             fps: if period_s > 0.0 {
@@ -233,6 +282,8 @@ impl Health {
             sink_errors,
             resets: self.resets,
             ipc: self.ipc.as_ref().map_or(IpcState::Off, |s| s.state()),
+            imu,
+            imu_hz,
         };
         self.last = c;
         self.latencies.clear();

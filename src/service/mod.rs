@@ -229,6 +229,14 @@ impl Service {
         }
     }
 
+    /// Reports `status` (the autopilot's IMU over MAVLink) as the health
+    /// line's `imu` and `imu_hz` fields.
+    pub fn watch_imu(&self, status: crate::publish::ImuStatus) {
+        if let Some(h) = lock(&self.shared.health).as_mut() {
+            h.watch_imu(status);
+        }
+    }
+
     /// The signal that ended the last run, if one did.
     pub fn stopped_by(&self) -> Option<&'static str> {
         self.stopped_by

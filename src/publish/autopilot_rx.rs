@@ -29,8 +29,9 @@
 //!
 //! # Time
 //! The stamps are on the autopilot's boot clock, which TIMESYNC maps onto
-//! ours ([`super::timesync`]). Before the map exists (three round trips)
-//! samples are dropped (`dropped_unsynced`). A sample not after the last
+//! ours ([`super::timesync`]). TIMESYNC requests go out every 50 ms until
+//! the map exists (three round trips), then at `timesync_hz`; samples
+//! before it are dropped (`dropped_unsynced`). A sample not after the last
 //! one kept is dropped (`dropped_out_of_order`).
 //!
 //! # Dropped samples
@@ -689,7 +690,13 @@ impl LinkClient for AutopilotRx {
     }
 
     fn tick(&mut self, now: Instant, out: &mut Outbox) {
-        let period = Duration::from_secs_f64(1.0 / self.cfg.timesync_hz);
+        // Quick round trips until the clock map exists (samples before it
+        // are dropped), then `timesync_hz`.
+        let period = if self.clock.line().is_none() {
+            Duration::from_millis(50).min(Duration::from_secs_f64(1.0 / self.cfg.timesync_hz))
+        } else {
+            Duration::from_secs_f64(1.0 / self.cfg.timesync_hz)
+        };
         if self.last_timesync.is_none_or(|t| now.duration_since(t) >= period) {
             self.last_timesync = Some(now);
             out.push(MavMessage::TIMESYNC(TIMESYNC_DATA {

@@ -20,6 +20,22 @@
 //! feeder) that vanishes and comes back; the report gives the actual close
 //! and reopen times on `CLOCK_MONOTONIC`, the time base of the captures.
 //!
+//! # The autopilot's IMU (`--mavlink URL`)
+//! With `--mavlink serial:DEV[:BAUD]|udpout:HOST:PORT|udpin:ADDR:PORT` the
+//! feeder also plays the autopilot on that link
+//! ([`crate::publish::autopilot_tx`]): HIGHRES_IMU at `--imu-rate` Hz paced
+//! with the frames (a sample at bag time `t` is sent when a frame at `t`
+//! would be due, stamped with that due time on this process's
+//! `CLOCK_MONOTONIC`), TIMESYNC answered on the same clock, a 1 Hz
+//! HEARTBEAT. The bag does not carry an IMU in this release, so the samples
+//! are synthesised (`sim::imu::synthesize`, ideal sensor) from the bag's
+//! ground truth (`/rig/ground_truth`, simulated bags): positions by a
+//! Catmull-Rom spline through the frame sets', rotations by slerp, played at
+//! `--rate` (the flight played twice as fast turns twice as fast), the IMU
+//! frame the body FRD frame of `[publish.mavlink]`'s default mounting
+//! unless the bag's rig file has an `[imu]` block. `--devices` may then skip
+//! every camera (`-,-,-`): the IMU alone, from the host of a HIL guest.
+//!
 //! # Damaged bags
 //! A bag cut off or with damaged chunks is salvaged (every intact frame set
 //! is fed, each skipped part is a warning on stderr) unless `--strict`.
@@ -32,9 +48,15 @@ use std::time::{Duration, Instant};
 use clap::Args;
 
 use super::CliError;
+use nalgebra::{Isometry3, Rotation3, Translation3};
+
 use crate::bag::{BagReader, Recovery};
 use crate::camera::V4l2Output;
-use crate::stream::monotonic_ns;
+use crate::publish::autopilot_tx::{AutopilotTx, AutopilotTxStats};
+use crate::publish::MavlinkConfig;
+use crate::sim::imu::{synthesize, ImuNoise, ImuSpec};
+use crate::sim::trajectory::Trajectory;
+use crate::stream::{monotonic_ns, ImuSample};
 use crate::track::GrayImage;
 
 /// Largest amount of image data held in memory (the bag is preloaded so a
@@ -72,6 +94,14 @@ pub struct FeedArgs {
     /// of salvaging what can be read of it.
     #[arg(long)]
     pub strict: bool,
+    /// Also play the autopilot on this MAVLink link: the IMU as HIGHRES_IMU,
+    /// TIMESYNC answers, HEARTBEAT (`serial:DEV[:BAUD]`, `udpout:HOST:PORT`,
+    /// `udpin:ADDR:PORT`).
+    #[arg(long)]
+    pub mavlink: Option<String>,
+    /// HIGHRES_IMU rate with `--mavlink`, Hz.
+    #[arg(long, default_value_t = 200.0)]
+    pub imu_rate: f64,
 }
 
 /// `--outage CAM:FROM:TO`.
@@ -120,6 +150,10 @@ pub struct FeedReport {
     pub rate: f64,
     /// `(camera, closed_ns, reopened_ns)` of each outage that happened.
     pub outages: Vec<(usize, u64, Option<u64>)>,
+    /// With `--mavlink`: what the fake autopilot sent and heard.
+    pub imu: Option<AutopilotTxStats>,
+    /// IMU samples skipped because they were already late.
+    pub imu_skipped_late: u64,
 }
 
 impl FeedReport {
@@ -134,6 +168,13 @@ impl FeedReport {
             "t0_ns": self.t0_ns,
             "loop_len_ns": self.loop_len_ns,
             "rate": self.rate,
+            "imu": self.imu.map(|s| serde_json::json!({
+                "sent": s.imu_sent,
+                "skipped_late": self.imu_skipped_late,
+                "timesync_answered": s.timesync_answered,
+                "interval_requests": s.interval_requests,
+                "highres_interval_us": s.highres_interval_us,
+            })),
             "outages": self.outages.iter().map(|&(camera, closed_ns, reopened_ns)| {
                 serde_json::json!({
                     "camera": camera,
@@ -183,12 +224,16 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     {
         return Err(format!("--outage: camera {} is not fed", o.camera).into());
     }
-    if !active.iter().any(|&a| a) {
-        return Err("--devices: every camera is skipped (`-`)".into());
+    if !active.iter().any(|&a| a) && args.mavlink.is_none() {
+        return Err("--devices: every camera is skipped (`-`) and no --mavlink".into());
+    }
+    if !(args.imu_rate.is_finite() && args.imu_rate >= 1.0 && args.imu_rate <= 2000.0) {
+        return Err(format!("--imu-rate: expected 1..=2000 Hz, got {}", args.imu_rate).into());
     }
     // Preload the active cameras' images.
     let mut times: Vec<u64> = Vec::new();
     let mut frames: Vec<Vec<GrayImage>> = Vec::new();
+    let mut truth: Vec<Option<Isometry3<f64>>> = Vec::new();
     let mut bytes = 0usize;
     let mut sets = reader.frame_sets()?;
     for rec in sets.by_ref() {
@@ -215,6 +260,7 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
             .into());
         }
         times.push(rec.timestamp_ns);
+        truth.push(rec.ground_truth);
         frames.push(imgs);
     }
     if sets.skipped_frame_sets() > 0 {
@@ -237,6 +283,10 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     };
     let loop_len = span + interval;
     let late_ns = (2.0 * interval as f64 / args.rate) as u64;
+    let imu_samples = match &args.mavlink {
+        None => Vec::new(),
+        Some(_) => imu_of_bag(&args.bag, &rig, &times, &truth, loop_len, args)?,
+    };
 
     let mut outputs: Vec<Option<V4l2Output>> = Vec::with_capacity(active.len());
     for (k, dev) in args.devices.iter().enumerate() {
@@ -259,14 +309,29 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     }
     let started = Instant::now();
     let start_ns = args.start_ns.unwrap_or_else(monotonic_ns);
+    let end = args
+        .duration
+        .map(|d| started + Duration::from_secs_f64(d.max(0.0)));
+    let imu_thread = match &args.mavlink {
+        None => None,
+        Some(url) => {
+            let tx = AutopilotTx::open(url).map_err(|e| format!("--mavlink: {e}"))?;
+            let plan = ImuPlan {
+                samples: imu_samples,
+                start_ns,
+                loop_len_ns: (loop_len as f64 / args.rate) as u64,
+                looped: args.looped,
+                end,
+            };
+            let stop = stop.clone();
+            Some(std::thread::spawn(move || plan.play(tx, &stop)))
+        }
+    };
     eprintln!(
         "spherevo feed: {} frame sets, start_ns={start_ns}, rate {}",
         times.len(),
         args.rate
     );
-    let end = args
-        .duration
-        .map(|d| started + Duration::from_secs_f64(d.max(0.0)));
     let mut report = FeedReport {
         devices: args.devices.clone(),
         written: vec![0; active.len()],
@@ -278,6 +343,8 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
         loop_len_ns: loop_len,
         rate: args.rate,
         outages: Vec::new(),
+        imu: None,
+        imu_skipped_late: 0,
     };
     let outage_ns = |o: &Outage| {
         (
@@ -352,6 +419,15 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
             break;
         }
     }
+    if let Some(t) = imu_thread {
+        // The frames are done: the IMU stops with them.
+        stop.store(true, Ordering::Relaxed);
+        let (stats, late) = t
+            .join()
+            .map_err(|_| "the IMU thread of --mavlink panicked".to_string())?;
+        report.imu = Some(stats);
+        report.imu_skipped_late = late;
+    }
     report.wall_s = started.elapsed().as_secs_f64();
     println!(
         "fed {} frame sets of {} into {} ({} loops, {} skipped late, {:.1} s)",
@@ -366,6 +442,149 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
         println!("{}", report.to_json());
     }
     Ok(report)
+}
+
+/// The flight of the bag's ground truth, in played time (`--rate`):
+/// Catmull-Rom positions, slerped rotations, clamped at both ends.
+struct GroundTruthFlight {
+    /// Played seconds since the first frame set.
+    times_s: Vec<f64>,
+    poses: Vec<Isometry3<f64>>,
+}
+
+impl Trajectory for GroundTruthFlight {
+    fn pose_at(&self, t_s: f64) -> Isometry3<f64> {
+        let n = self.times_s.len();
+        let t = t_s.clamp(self.times_s[0], self.times_s[n - 1]);
+        let i = match self.times_s.partition_point(|&x| x <= t) {
+            0 => 0,
+            k => (k - 1).min(n - 2),
+        };
+        let (t0, t1) = (self.times_s[i], self.times_s[i + 1]);
+        let u = if t1 > t0 { (t - t0) / (t1 - t0) } else { 0.0 };
+        let p = |k: usize| self.poses[k].translation.vector;
+        let (p0, p1, p2, p3) = (p(i.saturating_sub(1)), p(i), p(i + 1), p((i + 2).min(n - 1)));
+        let (u2, u3) = (u * u, u * u * u);
+        let pos = 0.5
+            * ((2.0 * p1)
+                + (p2 - p0) * u
+                + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u2
+                + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u3);
+        let r = self.poses[i]
+            .rotation
+            .try_slerp(&self.poses[i + 1].rotation, u, 1e-12)
+            .unwrap_or(self.poses[i].rotation);
+        Isometry3::from_parts(Translation3::from(pos), r)
+    }
+
+    fn duration_s(&self) -> Option<f64> {
+        self.times_s.last().copied()
+    }
+}
+
+/// The IMU samples of one loop, stamped in played ns since the first frame
+/// set (module doc: synthesised from the ground truth).
+fn imu_of_bag(
+    bag: &std::path::Path,
+    rig: &crate::rig_file::RigConfig,
+    times: &[u64],
+    truth: &[Option<Isometry3<f64>>],
+    loop_len_ns: u64,
+    args: &FeedArgs,
+) -> Result<Vec<ImuSample>, CliError> {
+    let poses: Option<Vec<Isometry3<f64>>> = truth.iter().copied().collect();
+    let poses = match poses {
+        Some(p) if p.len() >= 2 => p,
+        _ => {
+            return Err(format!(
+                "--mavlink: {} has no ground truth on every frame set to synthesise the IMU from                  (a simulated bag has it)",
+                bag.display()
+            )
+            .into())
+        }
+    };
+    let t0 = times[0];
+    let flight = GroundTruthFlight {
+        times_s: times
+            .iter()
+            .map(|&t| (t - t0) as f64 * 1e-9 / args.rate)
+            .collect(),
+        poses,
+    };
+    let r_rig_imu = match &rig.imu {
+        Some(m) => m.r_rig_imu(),
+        None => {
+            let rows = MavlinkConfig::default().rotation_body_rig;
+            Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_fn(|r, c| rows[r][c]))
+                .transpose()
+        }
+    };
+    let spec = ImuSpec {
+        rate_hz: args.imu_rate,
+        r_rig_imu,
+        noise: ImuNoise::ideal(),
+        time_offset_s: 0.0,
+        seed: 1,
+    };
+    let end_s = loop_len_ns as f64 * 1e-9 / args.rate;
+    let mut samples = synthesize(&flight, &spec, 0.0, end_s);
+    // One loop: [0, loop_len) in played time.
+    samples.retain(|s| (s.timestamp_ns as f64) < end_s * 1e9);
+    Ok(samples)
+}
+
+/// The IMU's schedule (played ns since `start_ns`, looped).
+struct ImuPlan {
+    samples: Vec<ImuSample>,
+    start_ns: u64,
+    loop_len_ns: u64,
+    looped: bool,
+    end: Option<Instant>,
+}
+
+impl ImuPlan {
+    /// Sends every sample when due; the stats and the count skipped late.
+    fn play(self, mut tx: AutopilotTx, stop: &AtomicBool) -> (AutopilotTxStats, u64) {
+        let mut late = 0u64;
+        let mut errors = 0u64;
+        let now = monotonic_ns();
+        let mut loop_index = if now > self.start_ns && self.looped && self.loop_len_ns > 0 {
+            (now - self.start_ns) / self.loop_len_ns
+        } else {
+            0
+        };
+        'outer: loop {
+            for s in &self.samples {
+                if stop.load(Ordering::Relaxed) || self.end.is_some_and(|e| Instant::now() >= e) {
+                    break 'outer;
+                }
+                let due = self.start_ns + loop_index * self.loop_len_ns + s.timestamp_ns;
+                let now = monotonic_ns();
+                if now > due + 50_000_000 {
+                    late += 1;
+                    continue;
+                }
+                // Sleep in slices so a stop is prompt.
+                let mut now = now;
+                while now < due && !stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_nanos(due - now).min(Duration::from_millis(50)));
+                    now = monotonic_ns();
+                }
+                if tx.send_imu(s, due).is_err() {
+                    errors += 1;
+                }
+            }
+            loop_index += 1;
+            if !self.looped {
+                break;
+            }
+        }
+        if errors > 0 {
+            eprintln!("spherevo feed: --mavlink: {errors} IMU messages could not be queued");
+        }
+        tx.close();
+        (tx.stats(), late)
+    }
 }
 
 #[cfg(test)]
@@ -408,6 +627,8 @@ mod tests {
             outage: vec![],
             json: false,
             strict: false,
+            mavlink: None,
+            imu_rate: 200.0,
         };
         let e = run(&args).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/flight.mcap"), "{e}");

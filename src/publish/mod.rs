@@ -24,6 +24,7 @@
 //! status bit says when not even the structure carries it forward.
 
 pub mod autopilot_rx;
+pub mod autopilot_tx;
 pub mod ipc;
 pub mod link;
 pub mod mavlink;

@@ -660,6 +660,21 @@ impl PoseSink for MavlinkSink {
                 "not converged"
             }
         );
+        if let Some(st) = &self.imu_status {
+            let s = st.stats();
+            eprintln!(
+                "mavlink imu: {}, {} samples accepted, dropped {} invalid + {} unsynced + {} out of order + {} queue full, {} rate requests, timesync {} requests {} replies",
+                st.state().as_str(),
+                s.accepted,
+                s.dropped_invalid,
+                s.dropped_unsynced,
+                s.dropped_out_of_order,
+                s.dropped_full,
+                s.rate_requests,
+                s.timesync_requests,
+                s.timesync_replies
+            );
+        }
         Ok(())
     }
 }

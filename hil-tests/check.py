@@ -415,6 +415,39 @@ def gpio(out, args):
     check(p95 < period_ns * 1e-6 / 4, f"every frame set sits on an edge (|offset| p95 {p95:.2f} ms < a quarter period)")
 
 
+def imu(out, args):
+    """The autopilot's IMU played by the host (`spherevo feed --mavlink`) into the
+    guest's ttyS1: the rate request was heard, TIMESYNC answered, and the nominal
+    daemon's health lines and summary say `imu ok`."""
+    say("autopilot IMU: host `spherevo feed --mavlink` -> TCP -> the guest's ttyS1 -> `spherevo run`")
+    fj = last_json(args.imu_feed) if args.imu_feed else None
+    check(fj is not None and fj.get("imu") is not None, "the host's IMU feeder printed its JSON summary")
+    if fj and fj.get("imu"):
+        i = fj["imu"]
+        say(f"    host feeder: {i['sent']} HIGHRES_IMU sent ({i['skipped_late']} late), "
+            f"{i['timesync_answered']} TIMESYNC answered, {i['interval_requests']} SET_MESSAGE_INTERVAL heard")
+        check(i["timesync_answered"] >= 3, "the guest's TIMESYNC requests reached the host autopilot")
+        check(i["highres_interval_us"] == 5000, "the guest asked for HIGHRES_IMU at 200 Hz (SET_MESSAGE_INTERVAL)")
+    msgs = read_mavlink(os.path.join(out, "mavlink.jsonl"))
+    asks = [m for m in msgs if m.get("mavpackettype") == "COMMAND_LONG" and m.get("command") == 511]
+    check(any(m.get("param1") == 105 for m in asks), "pymavlink saw MAV_CMD_SET_MESSAGE_INTERVAL for HIGHRES_IMU")
+    text = ""
+    p = os.path.join(out, "run-nominal.log")
+    if os.path.exists(p):
+        text = open(p, errors="replace").read()
+    health = [l for l in text.splitlines() if " health " in l or l.rstrip().endswith(" health")]
+    states = [m.group(1) for l in health for m in [re.search(r'\bimu="?([a-z]+)"?', l)] if m]
+    say(f"    nominal health lines: {len(health)}, imu states {sorted(set(states))}")
+    check("ok" in states, "the daemon's health line reports imu ok")
+    j = last_json(p)
+    if j and j.get("imu"):
+        st = j["imu"]["stats"]
+        say(f"    daemon: imu {j['imu']['state']}, {st['accepted']} samples accepted, "
+            f"dropped {st['dropped_invalid']} invalid + {st['dropped_unsynced']} unsynced + "
+            f"{st['dropped_out_of_order']} out of order, {j['imu']['late']} late for their frame set")
+        check(st["accepted"] > 0, "the daemon accepted IMU samples")
+
+
 def last_json_text(text):
     for line in reversed(text.splitlines()):
         line = line.strip()
@@ -434,6 +467,7 @@ def main():
     ap.add_argument("--bag", required=True)
     ap.add_argument("--gt", help="ground truth of the bag (TUM, bag time)")
     ap.add_argument("--elapsed", type=float, default=0)
+    ap.add_argument("--imu-feed", help="the host IMU feeder's log (`spherevo feed --mavlink --json`)")
     args = ap.parse_args()
     out = os.path.join(args.share, "out")
     console = open(args.console, errors="replace").read()
@@ -448,6 +482,7 @@ def main():
     nominal(out, args, gt)
     lost(out, args)
     mavlink(out, gt)
+    imu(out, args)
     gpio(out, args)
     record_killed(out, args)
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")

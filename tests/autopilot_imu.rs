@@ -18,9 +18,7 @@ use mavlink::ardupilotmega::{
 };
 use mavlink::{MavHeader, MavlinkVersion};
 use spherevo::publish::link::Framer;
-use spherevo::publish::{
-    ImuFillSource, ImuState, LinkStats, MavlinkConfig, MavlinkSink,
-};
+use spherevo::publish::{ImuFillSource, ImuState, LinkStats, MavlinkConfig, MavlinkSink};
 use spherevo::service::Health;
 use spherevo::stream::{monotonic_ns, FrameSet, FrameSource, SourceError};
 
@@ -58,7 +56,8 @@ impl FakeAutopilot {
     /// `None`).
     fn start(imu_for: Option<Duration>) -> Self {
         let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-        sock.set_read_timeout(Some(Duration::from_millis(1))).unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(1)))
+            .unwrap();
         let port = sock.local_addr().unwrap().port();
         let seen = Arc::new(Mutex::new(Seen::default()));
         let stop = Arc::new(AtomicBool::new(false));
@@ -107,8 +106,7 @@ impl FakeAutopilot {
                                 .unwrap()
                                 .interval_requests
                                 .push((c.param1, c.param2));
-                            if c.param1 == 105.0 && imu_for.is_some() && streaming_since.is_none()
-                            {
+                            if c.param1 == 105.0 && imu_for.is_some() && streaming_since.is_none() {
                                 streaming_since = Some(Instant::now());
                             }
                         }
@@ -241,8 +239,14 @@ fn autopilot_imu_reaches_the_frame_sets_on_the_camera_clock() {
         samples.len(),
         seen.interval_requests
     );
-    assert!(seen.interval_requests.contains(&(105.0, 5000.0)), "HIGHRES_IMU at 200 Hz asked");
-    assert!(seen.interval_requests.contains(&(31.0, 20000.0)), "ATTITUDE_QUATERNION at 50 Hz");
+    assert!(
+        seen.interval_requests.contains(&(105.0, 5000.0)),
+        "HIGHRES_IMU at 200 Hz asked"
+    );
+    assert!(
+        seen.interval_requests.contains(&(31.0, 20000.0)),
+        "ATTITUDE_QUATERNION at 50 Hz"
+    );
     assert!(seen.timesync_requests >= 3);
     assert!(samples.len() > 150, "{} samples", samples.len());
     assert!(with_imu > 40, "{with_imu} frame sets carried samples");
@@ -254,7 +258,10 @@ fn autopilot_imu_reaches_the_frame_sets_on_the_camera_clock() {
         worst = worst.max((s.timestamp_ns as i64 - truth).abs());
         assert!((s.accel_m_s2.z + 9.81).abs() < 1e-5 && (s.gyro_rad_s.z - 0.5).abs() < 1e-6);
     }
-    eprintln!("autopilot_imu: worst mapped-stamp error {:.3} ms", worst as f64 * 1e-6);
+    eprintln!(
+        "autopilot_imu: worst mapped-stamp error {:.3} ms",
+        worst as f64 * 1e-6
+    );
     // Loopback under load: the link thread polls every millisecond, which makes
     // the round trips asymmetric by up to 1 ms (half of it is mapping error).
     assert!(worst < 2_000_000, "worst mapping error {worst} ns");
@@ -278,7 +285,11 @@ fn a_link_without_imu_is_absent_and_asked_a_bounded_number_of_times() {
     let line = health.take(Instant::now());
     drop(sink);
     let seen = ap.seen.lock().unwrap();
-    let highres = seen.interval_requests.iter().filter(|r| r.0 == 105.0).count();
+    let highres = seen
+        .interval_requests
+        .iter()
+        .filter(|r| r.0 == 105.0)
+        .count();
     assert_eq!(highres, 3, "{:?}", seen.interval_requests);
     assert_eq!(line.imu, ImuState::Absent);
     assert_eq!(line.imu_hz, 0.0);
@@ -294,5 +305,98 @@ fn a_link_without_imu_is_absent_and_asked_a_bounded_number_of_times() {
     std::thread::sleep(Duration::from_millis(300));
     drop(sink);
     assert!(ap.seen.lock().unwrap().interval_requests.is_empty());
-    assert_eq!(Health::new(Duration::from_secs(1), None).take(Instant::now()).imu, ImuState::Off);
+    assert_eq!(
+        Health::new(Duration::from_secs(1), None)
+            .take(Instant::now())
+            .imu,
+        ImuState::Off
+    );
+}
+
+/// `spherevo feed --mavlink` plays a simulated bag's IMU as the autopilot:
+/// the daemon's receiver asks for the rate, syncs, and gets gravity-sized
+/// specific forces in its frame sets.
+#[test]
+fn feed_plays_the_bags_imu_as_an_autopilot() {
+    let dir = std::env::temp_dir().join(format!("spherevo-feed-imu-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bag = dir.join("small.mcap");
+    let bin = env!("CARGO_BIN_EXE_spherevo");
+    let st = std::process::Command::new(bin)
+        .args(["sim", "--frames", "12", "--fps", "10", "--out"])
+        .arg(&bag)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let feed = std::process::Command::new(bin)
+        .arg("feed")
+        .arg(&bag)
+        .args([
+            "--devices=-,-,-",
+            "--loop",
+            "--duration",
+            "4",
+            "--json",
+            "--mavlink",
+        ])
+        .arg(format!("udpin:127.0.0.1:{port}"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut sink = sink_to(port, &MavlinkConfig::default());
+    let status = sink.imu_status().unwrap();
+    let mut source = ImuFillSource::new(
+        Ticker {
+            next: Instant::now(),
+            sequence: 0,
+            left: 60,
+        },
+        sink.take_imu(),
+    );
+    let mut samples = Vec::new();
+    while let Some(fs) = source.next_frame_set() {
+        samples.extend_from_slice(&fs.unwrap().imu);
+    }
+    drop(sink);
+    let out = feed.wait_with_output().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let text = String::from_utf8_lossy(&out.stdout);
+    let j: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or("{}")).unwrap();
+    eprintln!(
+        "feed_imu: {} samples, receiver {:?}, feeder {}",
+        samples.len(),
+        status.stats(),
+        j["imu"]
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(j["imu"]["highres_interval_us"], 5000, "{j}");
+    assert!(j["imu"]["timesync_answered"].as_u64().unwrap() >= 3, "{j}");
+    assert!(samples.len() > 100, "{} samples", samples.len());
+    // The simulated flight is gentle: the specific force is about gravity.
+    let mut f: Vec<f64> = samples.iter().map(|s| s.accel_m_s2.norm()).collect();
+    f.sort_by(|a, b| a.total_cmp(b));
+    let median = f[f.len() / 2];
+    eprintln!(
+        "feed_imu: |f| median {median:.2}, min {:.2}, max {:.2} m/s^2",
+        f[0],
+        f[f.len() - 1]
+    );
+    assert!((8.8..10.8).contains(&median), "median |f| = {median}");
+    assert!(f.iter().all(|&g| (1.0..30.0).contains(&g)));
+    assert!(samples.iter().all(|s| s.gyro_rad_s.norm() < 5.0));
 }

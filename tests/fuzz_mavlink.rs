@@ -344,7 +344,11 @@ fn imu_receiver_queues_only_finite_plausible_ordered_samples() {
             },
         )
         .unwrap();
-    assert!(queued_total.get() > 100, "{} samples queued", queued_total.get());
+    assert!(
+        queued_total.get() > 100,
+        "{} samples queued",
+        queued_total.get()
+    );
 }
 
 #[test]

@@ -445,7 +445,7 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
 }
 
 /// The flight of the bag's ground truth, in played time (`--rate`):
-/// Catmull-Rom positions, slerped rotations, clamped at both ends.
+/// Catmull-Rom positions, slerped rotations, extrapolated at both ends.
 struct GroundTruthFlight {
     /// Played seconds since the first frame set.
     times_s: Vec<f64>,
@@ -455,26 +455,33 @@ struct GroundTruthFlight {
 impl Trajectory for GroundTruthFlight {
     fn pose_at(&self, t_s: f64) -> Isometry3<f64> {
         let n = self.times_s.len();
-        let t = t_s.clamp(self.times_s[0], self.times_s[n - 1]);
-        let i = match self.times_s.partition_point(|&x| x <= t) {
+        let i = match self.times_s.partition_point(|&x| x <= t_s) {
             0 => 0,
             k => (k - 1).min(n - 2),
         };
         let (t0, t1) = (self.times_s[i], self.times_s[i + 1]);
-        let u = if t1 > t0 { (t - t0) / (t1 - t0) } else { 0.0 };
+        let u = if t1 > t0 { (t_s - t0) / (t1 - t0) } else { 0.0 };
         let p = |k: usize| self.poses[k].translation.vector;
-        let (p0, p1, p2, p3) = (p(i.saturating_sub(1)), p(i), p(i + 1), p((i + 2).min(n - 1)));
+        let (p1, p2) = (p(i), p(i + 1));
+        let r = |u: f64| {
+            let (a, b) = (self.poses[i].rotation, self.poses[i + 1].rotation);
+            a * (a.inverse() * b).powf(u)
+        };
+        if !(0.0..=1.0).contains(&u) {
+            // Beyond the ends: on at the end segment's velocity and rate,
+            // so the loop's tail (one frame interval) has no false jolt.
+            return Isometry3::from_parts(Translation3::from(p1 + (p2 - p1) * u), r(u));
+        }
+        // Catmull-Rom; the end tangents match the extrapolation above.
+        let p0 = if i == 0 { 2.0 * p1 - p2 } else { p(i - 1) };
+        let p3 = if i + 2 >= n { 2.0 * p2 - p1 } else { p(i + 2) };
         let (u2, u3) = (u * u, u * u * u);
         let pos = 0.5
             * ((2.0 * p1)
                 + (p2 - p0) * u
                 + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u2
                 + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u3);
-        let r = self.poses[i]
-            .rotation
-            .try_slerp(&self.poses[i + 1].rotation, u, 1e-12)
-            .unwrap_or(self.poses[i].rotation);
-        Isometry3::from_parts(Translation3::from(pos), r)
+        Isometry3::from_parts(Translation3::from(pos), r(u))
     }
 
     fn duration_s(&self) -> Option<f64> {
@@ -567,7 +574,9 @@ impl ImuPlan {
                 // Sleep in slices so a stop is prompt.
                 let mut now = now;
                 while now < due && !stop.load(Ordering::Relaxed) {
-                    std::thread::sleep(Duration::from_nanos(due - now).min(Duration::from_millis(50)));
+                    std::thread::sleep(
+                        Duration::from_nanos(due - now).min(Duration::from_millis(50)),
+                    );
                     now = monotonic_ns();
                 }
                 if tx.send_imu(s, due).is_err() {

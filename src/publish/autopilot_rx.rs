@@ -498,7 +498,11 @@ pub struct AutopilotRx {
 impl AutopilotRx {
     /// The receiver of `cfg` for a link whose own ids are `own` (our frames
     /// echoed back are ignored), on `clock_ns` (the frame sets' clock).
-    pub fn new(cfg: &AutopilotImuConfig, own: (u8, u8), clock_ns: fn() -> u64) -> (Self, ImuReceiver) {
+    pub fn new(
+        cfg: &AutopilotImuConfig,
+        own: (u8, u8),
+        clock_ns: fn() -> u64,
+    ) -> (Self, ImuReceiver) {
         let (tx, rx) = bounded(cfg.queue.max(1));
         let shared = Arc::new(Shared {
             tx,
@@ -556,10 +560,8 @@ impl AutopilotRx {
             }
         }
         c.accepted.fetch_add(1, Ordering::Relaxed);
-        c.last_sample_ms.store(
-            (self.shared.clock_ns)() / 1_000_000 + 1,
-            Ordering::Relaxed,
-        );
+        c.last_sample_ms
+            .store((self.shared.clock_ns)() / 1_000_000 + 1, Ordering::Relaxed);
     }
 
     fn on_sample(&mut self, r: RemoteSample) {
@@ -626,13 +628,21 @@ impl AutopilotRx {
             q_ned_body: UnitQuaternion::from_quaternion(q),
             rates_rad_s: rates,
         };
-        *self.shared.attitude.lock().unwrap_or_else(|e| e.into_inner()) = Some(att);
+        *self
+            .shared
+            .attitude
+            .lock()
+            .unwrap_or_else(|e| e.into_inner()) = Some(att);
     }
 
     fn request_rates(&mut self, now: Instant, out: &mut Outbox) {
         self.last_request = Some(now);
         self.requests_unanswered += 1;
-        out.push(set_message_interval(self.target, HIGHRES_IMU_ID, self.cfg.rate_hz));
+        out.push(set_message_interval(
+            self.target,
+            HIGHRES_IMU_ID,
+            self.cfg.rate_hz,
+        ));
         if self.cfg.attitude_rate_hz > 0.0 {
             out.push(set_message_interval(
                 self.target,
@@ -697,7 +707,10 @@ impl LinkClient for AutopilotRx {
         } else {
             Duration::from_secs_f64(1.0 / self.cfg.timesync_hz)
         };
-        if self.last_timesync.is_none_or(|t| now.duration_since(t) >= period) {
+        if self
+            .last_timesync
+            .is_none_or(|t| now.duration_since(t) >= period)
+        {
             self.last_timesync = Some(now);
             out.push(MavMessage::TIMESYNC(TIMESYNC_DATA {
                 tc1: 0,
@@ -718,7 +731,11 @@ impl LinkClient for AutopilotRx {
                 now_ms.saturating_sub(ms) as u128 > retry.as_millis()
             }
         };
-        if !quiet || self.last_request.is_some_and(|t| now.duration_since(t) < retry) {
+        if !quiet
+            || self
+                .last_request
+                .is_some_and(|t| now.duration_since(t) < retry)
+        {
             return;
         }
         if self.requests_unanswered < self.cfg.request_retries {

@@ -181,9 +181,11 @@ mod tests {
             .unwrap()
             .port();
         let mut tx = AutopilotTx::open(&format!("udpin:127.0.0.1:{port}")).unwrap();
-        let mut sink =
-            MavlinkSink::open(&MavlinkConfig::default(), &format!("udpout:127.0.0.1:{port}"))
-                .unwrap();
+        let mut sink = MavlinkSink::open(
+            &MavlinkConfig::default(),
+            &format!("udpout:127.0.0.1:{port}"),
+        )
+        .unwrap();
         let mut rx = sink.take_imu().unwrap();
         let status = sink.imu_status().unwrap();
         let start = monotonic_ns();
@@ -207,13 +209,21 @@ mod tests {
         let st = tx.stats();
         assert!(st.timesync_answered >= 3, "{st:?}");
         assert_eq!(st.highres_interval_us, 5000, "{st:?}");
-        assert!(got.len() > 50, "{} samples, {:?}", got.len(), status.stats());
+        assert!(
+            got.len() > 50,
+            "{} samples, {:?}",
+            got.len(),
+            status.stats()
+        );
         assert!((got[0].gyro_rad_s - sample.gyro_rad_s).norm() < 1e-6);
         assert_eq!(status.state(), ImuState::Ok);
         // Same clock on both ends: the mapped stamp is the due time.
         let last = got.last().unwrap().timestamp_ns;
         let due_last = start + 149 * 10_000_000;
-        assert!((last as i64 - due_last as i64).abs() < 2_000_000, "{last} vs {due_last}");
+        assert!(
+            (last as i64 - due_last as i64).abs() < 2_000_000,
+            "{last} vs {due_last}"
+        );
         tx.close();
     }
 }

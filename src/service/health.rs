@@ -253,7 +253,11 @@ impl Health {
                     tracing::info!("autopilot IMU resumed");
                 }
                 self.imu_last_state = state;
-                let hz = if period_s > 0.0 { n as f64 / period_s } else { 0.0 };
+                let hz = if period_s > 0.0 {
+                    n as f64 / period_s
+                } else {
+                    0.0
+                };
                 (state, hz)
             }
         };

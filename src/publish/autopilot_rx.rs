@@ -613,7 +613,7 @@ impl AutopilotRx {
             f64::from(d.yawspeed),
         );
         let n = q.norm();
-        if !(n.is_finite() && (0.5..2.0).contains(&n)) || !rates.iter().all(|v| v.is_finite()) {
+        if !(n.is_finite() && (0.5..2.0).contains(&n) && rates.iter().all(|v| v.is_finite())) {
             self.shared
                 .counters
                 .dropped_invalid

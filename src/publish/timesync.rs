@@ -262,6 +262,7 @@ mod tests {
         // local - 3 s, running 50 ppm fast.
         let (offset, ppm) = (-3_000_000_000i64, 50.0);
         let mut worst = 0f64;
+        let mut worst_steady = 0f64;
         let mut t = 10_000_000_000i64;
         for k in 0..400 {
             // Legs of 0.3..3 ms, with one in ten delayed by up to 8 ms.
@@ -279,11 +280,20 @@ mod tests {
                 let local = now + 100_000_000;
                 let got = fit.to_local(remote(local, offset, ppm)).unwrap();
                 worst = worst.max((got - local).abs() as f64);
+                if k >= 64 {
+                    worst_steady = worst_steady.max((got - local).abs() as f64);
+                }
             }
             t += 250_000_000; // 4 Hz
         }
-        assert!(worst < 1e6, "worst mapping error {worst} ns");
         let line = fit.line().unwrap();
+        eprintln!(
+            "timesync: worst mapping error {:.3} ms (after a full window: {:.3} ms), drift {:.1} ppm",
+            worst * 1e-6,
+            worst_steady * 1e-6,
+            line.drift * 1e6
+        );
+        assert!(worst < 1e6, "worst mapping error {worst} ns");
         assert!(
             (line.drift - 50e-6).abs() < 10e-6,
             "drift {} ppm",

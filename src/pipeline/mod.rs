@@ -55,6 +55,7 @@ pub mod calibrate;
 pub mod covariance;
 pub mod eval;
 pub mod frontend;
+pub mod gyro;
 pub mod metric_scale;
 pub mod odometry;
 pub mod options;

@@ -18,8 +18,22 @@
 //! that motion. Measured on the built-in aggressive flight (seed 3, 900
 //! frame sets, photographs): ATE 6.35 % -> 4.42 %, RPE 2.34 -> 0.75 deg/m;
 //! the built-in and the recorded flights unchanged within their noise.
+//!
+//! With the gyro ([`CameraFrontend::process_with_gyro`]: the rig's gyro
+//! orientation `R_0_rig` at this frame set, `crate::pipeline::gyro`), every
+//! feature is predicted from the rotation since the last frame this camera
+//! tracked instead:
+//! ```text
+//! R_cam(k)_cam(k-1) = R_rig_cam^T R_0_rig(k)^T R_0_rig(k-1) R_rig_cam
+//! pixel_k ~ project(R_cam(k)_cam(k-1) unproject(pixel_k-1))
+//! ```
+//! exact for the rotational flow at any rate (what is left is the
+//! translation's parallax, a few pixels per frame); a feature whose
+//! prediction cannot be projected falls back to the median motion.
+//! `survival()` is the mean over frames of the fraction of live features
+//! kept (`replay --json`'s `track_survival`).
 
-use nalgebra::{Rotation3, Vector2};
+use nalgebra::{Rotation3, Vector2, Vector3};
 
 pub use crate::stream::{CameraFeatures, TrackedBearing};
 
@@ -42,6 +56,11 @@ pub struct CameraFrontend {
     /// Scratch for the medians (no allocation per frame once grown).
     dx: Vec<f32>,
     dy: Vec<f32>,
+    /// `R_0_rig` of the last frame tracked (gyro prediction).
+    last_gyro: Option<Rotation3<f64>>,
+    /// Sum over frames of the fraction of features kept, and the frames.
+    survival_sum: f64,
+    survival_frames: u64,
 }
 
 /// Tracked features needed to trust the last frame's median motion.
@@ -67,6 +86,9 @@ impl CameraFrontend {
             flow_px: [0.0; 2],
             dx: Vec::with_capacity(opts.max_features),
             dy: Vec::with_capacity(opts.max_features),
+            last_gyro: None,
+            survival_sum: 0.0,
+            survival_frames: 0,
         })
     }
 
@@ -83,6 +105,23 @@ impl CameraFrontend {
     /// (cleared first). An image of the wrong size, or a tracker error,
     /// leaves `out.ok == false` and the tracker's state untouched.
     pub fn process(&mut self, image: ImageView<'_>, out: &mut CameraFeatures) {
+        self.process_with_gyro(image, None, out);
+    }
+
+    /// Mean over the frames tracked of the fraction of live features kept
+    /// (None before two frames).
+    pub fn survival(&self) -> Option<(f64, u64)> {
+        (self.survival_frames > 0).then_some((self.survival_sum, self.survival_frames))
+    }
+
+    /// [`CameraFrontend::process`] with the gyro orientation `R_0_rig` of
+    /// this frame set (module doc); `None` predicts from the last motion.
+    pub fn process_with_gyro(
+        &mut self,
+        image: ImageView<'_>,
+        r_0_rig: Option<Rotation3<f64>>,
+        out: &mut CameraFeatures,
+    ) {
         out.clear();
         out.camera = self.camera;
         if image.width() != self.width || image.height() != self.height {
@@ -92,12 +131,31 @@ impl CameraFrontend {
         // about the same 10-60 px per frame, and the pyramid then only has to
         // find the change of that motion, not all of it.
         let [fx, fy] = self.flow_px;
-        let Ok(results) = self
-            .tracker
-            .process_with_prediction(image, |p| [p[0] + fx, p[1] + fy])
-        else {
+        // The gyro's rotation of this camera since its last frame.
+        let r_cc = match (r_0_rig, self.last_gyro) {
+            (Some(now), Some(before)) => {
+                Some(self.r_rig_cam.inverse() * now.inverse() * before * self.r_rig_cam)
+            }
+            _ => None,
+        };
+        self.last_gyro = r_0_rig;
+        let model = self.model;
+        let predict = |p: [f32; 2]| {
+            let flow = [p[0] + fx, p[1] + fy];
+            let Some(r) = &r_cc else {
+                return flow;
+            };
+            let px = Vector2::new(f64::from(p[0]), f64::from(p[1]));
+            model
+                .unproject(&px)
+                .and_then(|b: Vector3<f64>| model.project(&(r * b)))
+                .filter(|q| q.x.is_finite() && q.y.is_finite())
+                .map_or(flow, |q| [q.x as f32, q.y as f32])
+        };
+        let Ok(results) = self.tracker.process_with_prediction(image, predict) else {
             return;
         };
+        let alive_before = results.len();
         self.dx.clear();
         self.dy.clear();
         for r in results.iter().filter(|r| r.status == TrackStatus::Tracked) {
@@ -105,6 +163,10 @@ impl CameraFrontend {
             self.dy.push(r.curr[1] - r.prev[1]);
         }
         out.tracked = self.dx.len();
+        if alive_before > 0 {
+            self.survival_sum += out.tracked as f64 / alive_before as f64;
+            self.survival_frames += 1;
+        }
         self.flow_px = if out.tracked >= MIN_FLOW_FEATURES {
             [median(&mut self.dx), median(&mut self.dy)]
         } else {
@@ -129,6 +191,9 @@ impl CameraFrontend {
     pub fn reset(&mut self) {
         self.tracker.reset();
         self.flow_px = [0.0; 2];
+        self.last_gyro = None;
+        self.survival_sum = 0.0;
+        self.survival_frames = 0;
     }
 }
 

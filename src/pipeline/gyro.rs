@@ -49,12 +49,16 @@
 //! alignment `R_level_world` is the smallest rotation taking it to the
 //! configured down axis (see `crate::publish::rig_pose`).
 
-use nalgebra::{Rotation3, Unit, Vector3};
+use nalgebra::{Isometry3, Matrix6, Rotation3, SMatrix, Unit, UnitQuaternion, Vector3};
 
-use crate::stream::ImuSample;
+use super::covariance::{from_upper_triangle, relative_covariance, upper_triangle};
+use crate::geometry::refine_central::tangent_basis;
+use crate::geometry::RelPose;
+use crate::rig_file::ImuMount;
+use crate::stream::{ImuSample, PoseEstimate};
 
 /// Samples kept for the interpolation at frame times.
-pub const HISTORY: usize = 128;
+pub const HISTORY: usize = 512;
 /// Longest extrapolation past the newest sample, nanoseconds.
 pub const MAX_EXTRAPOLATION_NS: i64 = 50_000_000;
 /// Largest gap between samples that is integrated (a longer one breaks the
@@ -126,6 +130,9 @@ pub struct GyroIntegrator {
     len: usize,
     /// Samples integrated since the start.
     samples: u64,
+    /// Chains started (a gap starts a new one: orientations of different
+    /// chains are not comparable).
+    epoch: u64,
 }
 
 impl GyroIntegrator {
@@ -148,7 +155,13 @@ impl GyroIntegrator {
             head: 0,
             len: 0,
             samples: 0,
+            epoch: 0,
         }
+    }
+
+    /// The current chain (see [`GyroIntegrator::push`]).
+    pub fn epoch(&self) -> u64 {
+        self.epoch
     }
 
     /// `R_rig_imu`.
@@ -161,6 +174,7 @@ impl GyroIntegrator {
         self.len = 0;
         self.head = 0;
         self.samples = 0;
+        self.epoch += 1;
     }
 
     /// Samples integrated since the start.
@@ -207,7 +221,8 @@ impl GyroIntegrator {
             if dt_ns > MAX_GAP_NS {
                 // A gap: the chain restarts (orientations before it are
                 // no longer comparable with those after).
-                self.reset();
+                self.len = 0;
+                self.epoch += 1;
                 Rotation3::identity()
             } else {
                 let w = 0.5 * (last.omega + omega);
@@ -430,6 +445,191 @@ impl GravityAlignment {
     /// `R_level_world`.
     pub fn r_level_world(&self) -> &Rotation3<f64> {
         &self.r_level_world
+    }
+}
+
+/// The gyro orientation at one frame set: `R_0_rig` of chain `epoch`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GyroStamp {
+    pub epoch: u64,
+    pub t_ns: i64,
+    pub r_0_rig: Rotation3<f64>,
+}
+
+/// A rotation prior `R_c_K` from the gyro, isotropic variance `var` rad^2
+/// per axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RotationPrior {
+    pub r_c_k: Rotation3<f64>,
+    pub var: f64,
+    /// Interval, seconds.
+    pub dt_s: f64,
+}
+
+/// Fuses a gyro rotation prior with a vision motion (`R_c_K`, unit `t`)
+/// whose information over `(eps, d)` is `information` (`covariance` module
+/// doc: left rotation perturbation, tangent translation direction): one
+/// Gauss-Newton step of `x^T I x + (eps - delta)^T P (eps - delta)` at the
+/// vision optimum, `delta = Log(R_gyro R_vision^T)`, `P = I_3 / var`, with
+/// `I` the inverse of the vision covariance plus `rot_floor_var` on the
+/// rotation (the fit's own information is over-confident: the odometry's
+/// model floor). The direction moves with the rotation through their
+/// correlation. Returns the fused motion and `information + P`.
+pub fn fuse_rotation_prior(
+    vision: &RelPose,
+    information: &SMatrix<f64, 5, 5>,
+    inliers: usize,
+    threshold_rad: f64,
+    rot_floor_var: f64,
+    prior: &RotationPrior,
+) -> Option<(RelPose, SMatrix<f64, 5, 5>)> {
+    if !(prior.var > 0.0 && prior.var.is_finite()) {
+        return None;
+    }
+    let mut cov = relative_covariance(information, inliers, threshold_rad);
+    for i in 0..3 {
+        cov[(i, i)] += rot_floor_var;
+    }
+    let info_v = cov.try_inverse()?;
+    let mut p = SMatrix::<f64, 5, 5>::zeros();
+    for i in 0..3 {
+        p[(i, i)] = 1.0 / prior.var;
+    }
+    let delta = (prior.r_c_k * vision.rotation.inverse()).scaled_axis();
+    let rhs = p * SMatrix::<f64, 5, 1>::new(delta.x, delta.y, delta.z, 0.0, 0.0);
+    let x = (info_v + p).cholesky()?.solve(&rhs);
+    if !x.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let rotation = Rotation3::from_scaled_axis(Vector3::new(x[0], x[1], x[2])) * vision.rotation;
+    let translation = if vision.translation.norm() > 0.5 {
+        let b = tangent_basis(&vision.translation);
+        (vision.translation + b * nalgebra::Vector2::new(x[3], x[4])).normalize()
+    } else {
+        vision.translation
+    };
+    let mut fused = information + p;
+    fused = (fused + fused.transpose()) * 0.5;
+    Some((
+        RelPose {
+            rotation,
+            translation,
+        },
+        fused,
+    ))
+}
+
+/// Everything the estimation stage does with the IMU (module doc): its own
+/// bias-corrected integration, the bias filter, the gravity alignment.
+#[derive(Debug, Clone)]
+pub struct GyroAid {
+    pub integ: GyroIntegrator,
+    pub noise: GyroNoise,
+    pub bias: BiasFilter,
+    pub gravity: GravityAlignment,
+    /// Samples integrated over the run.
+    pub samples: u64,
+}
+
+impl GyroAid {
+    /// For an IMU mounted as `mount`; gravity is aligned with the rig
+    /// axis `down_rig` of the world (the rig at the first frame set).
+    pub fn new(mount: &ImuMount, down_rig: Vector3<f64>) -> Self {
+        let noise = GyroNoise::default();
+        Self {
+            integ: GyroIntegrator::new(mount.r_rig_imu(), mount.time_offset_ms),
+            noise,
+            bias: BiasFilter::new(&noise),
+            gravity: GravityAlignment::new(down_rig),
+            samples: 0,
+        }
+    }
+
+    /// A new run: history, bias, gravity forgotten.
+    pub fn restart(&mut self) {
+        self.integ.reset();
+        self.integ.set_bias_imu(Vector3::zeros());
+        self.bias = BiasFilter::new(&self.noise);
+        self.gravity.reset();
+        self.samples = 0;
+    }
+
+    /// Integrates a frame set's samples (oldest first) and feeds the
+    /// accelerometer to the gravity alignment.
+    pub fn push(&mut self, samples: &[ImuSample]) {
+        let r_rig_imu = *self.integ.r_rig_imu();
+        for s in samples {
+            if let Some(r) = self.integ.push(s) {
+                self.samples += 1;
+                let t = self.integ.camera_time_ns(s);
+                self.gravity.add(t, &r, &(r_rig_imu * s.accel_m_s2));
+            }
+        }
+    }
+
+    /// The gyro orientation at a frame set (the first one fixes the world
+    /// for the gravity alignment).
+    pub fn at_frame(&mut self, timestamp_ns: u64) -> Option<GyroStamp> {
+        let t_ns = timestamp_ns.min(i64::MAX as u64) as i64;
+        let r = self.integ.orientation_at(t_ns);
+        if self.samples > 0 {
+            self.gravity.set_origin(t_ns, r);
+        }
+        r.map(|r_0_rig| GyroStamp {
+            epoch: self.integ.epoch(),
+            t_ns,
+            r_0_rig,
+        })
+    }
+
+    /// The rotation prior `R_c_K` between two stamps of the same chain.
+    pub fn prior(&self, kf: &GyroStamp, now: &GyroStamp) -> Option<RotationPrior> {
+        if kf.epoch != now.epoch || now.t_ns < kf.t_ns {
+            return None;
+        }
+        let dt_s = (now.t_ns - kf.t_ns) as f64 * 1e-9;
+        Some(RotationPrior {
+            r_c_k: now.r_0_rig.inverse() * kf.r_0_rig,
+            var: self.noise.angle_var(dt_s, self.bias.sigma()),
+            dt_s,
+        })
+    }
+
+    /// Fuses a vision rotation `R_c_K` (per-axis variance `vision_var`)
+    /// over the prior's interval into the bias (module doc).
+    pub fn observe_bias(&mut self, prior: &RotationPrior, r_c_k_vision: &Rotation3<f64>, vision_var: f64) {
+        let white = self.noise.angle_var(prior.dt_s, 0.0);
+        if self.bias.update(
+            &r_c_k_vision.inverse(),
+            &prior.r_c_k.inverse(),
+            prior.dt_s,
+            vision_var,
+            white,
+        ) {
+            let b = self.bias.bias_imu(self.integ.r_rig_imu());
+            self.integ.set_bias_imu(self.integ.bias_imu() + b);
+            // The filter's estimate is now in the integration.
+            self.bias.bias_rig = Vector3::zeros();
+        }
+    }
+
+    /// Rotates a published pose and its covariance into the gravity-level
+    /// world (module doc): `T_level_rig = R_level_world T_world_rig`.
+    pub fn level(&self, pose: &mut PoseEstimate) {
+        if !self.gravity.is_known() {
+            return;
+        }
+        let r = *self.gravity.r_level_world();
+        let iso = Isometry3::from_parts(
+            nalgebra::Translation3::identity(),
+            UnitQuaternion::from_rotation_matrix(&r),
+        );
+        pose.t_world_rig = iso * pose.t_world_rig;
+        let mut j = Matrix6::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        j.fixed_view_mut::<3, 3>(3, 3).copy_from(r.matrix());
+        let cov = from_upper_triangle(&pose.covariance);
+        pose.covariance = upper_triangle(&(j * cov * j.transpose()));
     }
 }
 

@@ -49,6 +49,25 @@
 //! buffers. Thresholds and bearing sigmas are per camera: pixels over each
 //! camera's own focal length (`rig_motion` module doc).
 //!
+//! # With the IMU ([`Odometry::set_imu`], `gyro` module doc)
+//! The frame sets' samples are integrated here too, with the bias estimate
+//! (`Odometry::push_imu`), and give the rotation `R_c_K` since the keyframe
+//! with its variance: a prior. In step 2, a five-point motion whose rotation
+//! agrees with the prior (within 4 sigma of both, at least 0.5 deg) is fused
+//! with it (`gyro::fuse_rotation_prior`: one Gauss-Newton step with the
+//! prior's information, the direction moving with the rotation); one that
+//! disagrees, or no five-point motion at all, is compared with the
+//! translation RANSAC given the gyro's rotation
+//! (`RigMotionEstimator::estimate_given_rotation`), and the one with more
+//! inliers is kept. At every keyframe the vision rotation over the keyframe
+//! interval updates the gyro bias. When vision fails (step 6) the
+//! orientation follows the gyro from the last good pose while the position
+//! stays (still `LOST`: the translation is not known), so a trajectory
+//! re-initialised after a failure starts with the right orientation.
+//! Published poses are rotated into the gravity-level world
+//! (`GyroAid::level`). Without a mount or without samples, none of this
+//! runs and every result is as without an IMU.
+//!
 //! Covariances: [`covariance`](super::covariance). Every buffer is sized at
 //! construction or grows to the feature count once; the steady state does
 //! not allocate.
@@ -58,6 +77,7 @@ use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3
 use super::bundle::{BaStats, BaWindow};
 use super::covariance::{inflate, propagate, relative_covariance, upper_triangle};
 use super::frontend::CameraFeatures;
+use super::gyro::{fuse_rotation_prior, GyroAid, GyroStamp, RotationPrior};
 use super::metric_scale::{MetricScale, MetricScaleOptions, MetricStats, WindowScale};
 use super::options::{OdometryConfig, PipelineOptions, ScaleMethod};
 use super::rig_motion::{camera_angles_rad, RigMotion, RigMotionEstimator};
@@ -69,6 +89,8 @@ use crate::geometry::ba::{refine_pose, PoseObservation};
 use crate::geometry::rig::Rig;
 use crate::geometry::scale::{integrate, scale_ratio};
 use crate::geometry::{angle_between_deg, RelPose};
+use crate::rig_file::ImuMount;
+use crate::stream::ImuSample;
 
 /// Inliers a camera needs to count in `cameras_used`.
 pub const MIN_CAMERA_INLIERS: usize = 10;
@@ -93,6 +115,11 @@ const SPEED_CARRY_SIGMA: f64 = 0.3;
 /// Position and angle variance added per frame set while lost.
 const LOST_VAR_M2: f64 = 0.05 * 0.05;
 const LOST_VAR_RAD2: f64 = 0.01 * 0.01;
+/// A vision rotation within this many sigmas (of gyro and vision together)
+/// of the gyro's agrees with it.
+const GYRO_GATE_SIGMAS: f64 = 4.0;
+/// The smallest disagreement that counts, radians (0.5 deg).
+const GYRO_MIN_GATE_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct KfFeature {
@@ -136,6 +163,8 @@ struct Keyframe {
     num_points: usize,
     /// Id in the bundle-adjustment window (0: none).
     ba_id: u64,
+    /// The gyro orientation at the keyframe (with the IMU).
+    gyro: Option<GyroStamp>,
 }
 
 impl Keyframe {
@@ -148,6 +177,7 @@ impl Keyframe {
             num_features: 0,
             num_points: 0,
             ba_id: 0,
+            gyro: None,
         }
     }
 }
@@ -165,6 +195,13 @@ pub struct OdometryStats {
     pub scale_fallbacks: u64,
     /// Frame sets whose pose the motion-only refinement set.
     pub refined: u64,
+    /// Motions fused with the gyro's rotation prior.
+    pub gyro_fused: u64,
+    /// Motions estimated from the gyro's rotation (five-point failed or
+    /// contradicted by the gyro).
+    pub gyro_hypotheses: u64,
+    /// Failed frame sets whose orientation the gyro carried.
+    pub gyro_bridged: u64,
 }
 
 /// Settings fixed at construction.
@@ -271,6 +308,13 @@ pub struct Odometry {
     /// Units per metre from the windows' offset scale; what is published
     /// is in metres (`metric_scale` module doc).
     metric: MetricScale,
+    /// The IMU's use (module doc), when a mount was given.
+    gyro: Option<GyroAid>,
+    /// The gyro orientation at the frame set being processed.
+    gyro_now: Option<GyroStamp>,
+    /// The gyro orientation and the pose's orientation at the last frame
+    /// set whose motion was estimated (bridging failures).
+    gyro_anchor: Option<(GyroStamp, UnitQuaternion<f64>)>,
 }
 
 /// One inlier angle for the fallback covariance of a motion whose inliers
@@ -337,7 +381,34 @@ impl Odometry {
                 .enabled
                 .then(|| BaWindow::new(&opts.estimator.ba, rig)),
             metric: MetricScale::new(MetricScaleOptions::default()),
+            gyro: None,
+            gyro_now: None,
+            gyro_anchor: None,
         }
+    }
+
+    /// Uses the IMU mounted as `mount` (module doc); gravity is aligned with
+    /// the rig axis `down_rig` of the world.
+    pub fn set_imu(&mut self, mount: &ImuMount, down_rig: Vector3<f64>) {
+        self.gyro = Some(GyroAid::new(mount, down_rig));
+    }
+
+    /// A frame set's IMU samples, in the order of the frame sets (before
+    /// its [`Odometry::process`]; ignored without [`Odometry::set_imu`]).
+    pub fn push_imu(&mut self, samples: &[ImuSample]) {
+        if let Some(g) = self.gyro.as_mut() {
+            g.push(samples);
+        }
+    }
+
+    /// The IMU was used in this run (a mount and samples).
+    pub fn imu_used(&self) -> bool {
+        self.gyro.as_ref().is_some_and(|g| g.samples > 0)
+    }
+
+    /// The gyro's state (bias, gravity), with the IMU.
+    pub fn gyro(&self) -> Option<&GyroAid> {
+        self.gyro.as_ref()
     }
 
     /// The bundle-adjustment window, when enabled.
@@ -388,6 +459,11 @@ impl Odometry {
             b.forget_offset_scale();
         }
         self.metric = MetricScale::new(*self.metric.options());
+        if let Some(g) = self.gyro.as_mut() {
+            g.restart();
+        }
+        self.gyro_now = None;
+        self.gyro_anchor = None;
     }
 
     /// Processes one frame set (`cams[k]` is camera `k`; missing or `!ok`
@@ -400,6 +476,7 @@ impl Odometry {
     ) -> PoseEstimate {
         self.stats.frames += 1;
         self.poll_ba();
+        self.gyro_now = self.gyro.as_mut().and_then(|g| g.at_frame(timestamp_ns));
         let mut pose = if !self.state.has_keyframe() {
             self.try_start(sequence, timestamp_ns, cams)
         } else {
@@ -411,6 +488,9 @@ impl Odometry {
         // Internally in trajectory units; published in metres.
         self.metric.step(&self.last_pose.translation.vector);
         self.metric.publish(&mut pose);
+        if let Some(g) = &self.gyro {
+            g.level(&mut pose);
+        }
         pose
     }
 
@@ -450,8 +530,10 @@ impl Odometry {
             .map(|c| c.features.len())
             .sum();
         if total < self.settings.opts.min_init_features as usize {
+            self.bridge_orientation();
             return self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0);
         }
+        self.gyro_anchor = self.gyro_now.map(|g| (g, self.last_pose.rotation));
         let (mut n, mut used) = (0usize, 0usize);
         for k in 0..self.settings.n_cams {
             self.kf.cams[k].clear();
@@ -475,6 +557,7 @@ impl Odometry {
         self.kf.num_features = n;
         self.kf.num_points = 0;
         self.kf.ba_id = 0;
+        self.kf.gyro = self.gyro_now;
         if let Some(b) = self.ba.as_mut() {
             b.reset();
             let kf = &self.kf;
@@ -508,6 +591,7 @@ impl Odometry {
         };
         self.stats.failures += 1;
         self.last_cov = inflate(&self.last_cov, LOST_VAR_M2, LOST_VAR_RAD2);
+        self.bridge_orientation();
         if failures >= self.settings.opts.max_failures {
             // Re-initialise: the next frame set with features starts a new
             // trajectory at the last pose.
@@ -532,6 +616,91 @@ impl Odometry {
             }
         }
         self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0)
+    }
+
+    /// Vision failed: the orientation follows the gyro from the last good
+    /// pose (module doc); the position stays.
+    fn bridge_orientation(&mut self) {
+        let (Some(g), Some((a, q)), Some(now)) = (&self.gyro, self.gyro_anchor, self.gyro_now)
+        else {
+            return;
+        };
+        if let Some(p) = g.prior(&a, &now) {
+            // R_world_c = R_world_a R_c_a^T.
+            self.last_pose.rotation = q * UnitQuaternion::from_rotation_matrix(&p.r_c_k.inverse());
+            self.stats.gyro_bridged += 1;
+        }
+    }
+
+    /// The gyro's rotation prior since the keyframe, with the IMU.
+    fn gyro_prior(&self) -> Option<RotationPrior> {
+        let g = self.gyro.as_ref()?;
+        g.prior(self.kf.gyro.as_ref()?, self.gyro_now.as_ref()?)
+    }
+
+    /// The motion K -> c from the five-point result `vision` and the gyro
+    /// prior (module doc, "With the IMU"); fills the inlier mask. Also the
+    /// vision rotation and its variance when it agreed with the gyro (the
+    /// bias observation).
+    fn choose_motion(
+        &mut self,
+        vision: Result<RigMotion, crate::geometry::EstimateError>,
+        prior: Option<RotationPrior>,
+    ) -> Option<(RigMotion, Option<(nalgebra::Rotation3<f64>, f64)>)> {
+        self.scratch.mask.clear();
+        if vision.is_ok() {
+            self.scratch
+                .mask
+                .extend_from_slice(self.estimator.inliers());
+        }
+        let Some(p) = prior else {
+            return vision.ok().map(|m| (m, None));
+        };
+        let thr = self.settings.threshold_rad[0];
+        let floor = MODEL_ROT_SIGMA_RAD * MODEL_ROT_SIGMA_RAD;
+        let vision_var = |m: &RigMotion| {
+            let c = relative_covariance(&m.information, m.num_inliers, thr);
+            (c[(0, 0)] + c[(1, 1)] + c[(2, 2)]) / 3.0 + floor
+        };
+        let min = self.settings.min_inliers;
+        let vision = vision.ok();
+        if let Some(v) = vision.filter(|v| v.num_inliers >= min) {
+            let var = vision_var(&v);
+            let err = (p.r_c_k * v.pose.rotation.inverse()).angle();
+            let gate = (GYRO_GATE_SIGMAS * (3.0 * (var + p.var)).sqrt()).max(GYRO_MIN_GATE_RAD);
+            if err <= gate {
+                let fused = fuse_rotation_prior(&v.pose, &v.information, v.num_inliers, thr, floor, &p);
+                let mut m = v;
+                if let Some((pose, information)) = fused {
+                    m.pose = pose;
+                    m.information = information;
+                    self.stats.gyro_fused += 1;
+                }
+                return Some((m, Some((v.pose.rotation, var))));
+            }
+        }
+        let given = self
+            .estimator
+            .estimate_given_rotation(
+                &self.scratch.b_k,
+                &self.scratch.b_c,
+                &self.scratch.cam_idx,
+                &p.r_c_k,
+                p.var,
+            )
+            .ok();
+        match (vision, given) {
+            (v, Some(g)) if g.num_inliers >= min && g.num_inliers > v.map_or(0, |v| v.num_inliers) => {
+                self.scratch.mask.clear();
+                self.scratch
+                    .mask
+                    .extend_from_slice(self.estimator.inliers());
+                self.stats.gyro_hypotheses += 1;
+                Some((g, None))
+            }
+            (Some(v), _) => Some((v, None)),
+            _ => None,
+        }
     }
 
     /// Merge of the keyframe's and the frame set's id-sorted feature lists.
@@ -577,19 +746,16 @@ impl Odometry {
         if self.scratch.b_k.len() < self.settings.min_inliers.max(8) {
             return None;
         }
-        let m = self
-            .estimator
-            .estimate(&self.scratch.b_k, &self.scratch.b_c, &self.scratch.cam_idx)
-            .ok()?;
+        let vision =
+            self.estimator
+                .estimate(&self.scratch.b_k, &self.scratch.b_c, &self.scratch.cam_idx);
+        let prior = self.gyro_prior();
+        let (m, vision_rot) = self.choose_motion(vision, prior)?;
         if m.num_inliers < self.settings.min_inliers
             || (!m.pure_rotation && !(m.pose.translation.norm() > 0.5))
         {
             return None;
         }
-        self.scratch.mask.clear();
-        self.scratch
-            .mask
-            .extend_from_slice(self.estimator.inliers());
         if self.scratch.mask.len() != self.scratch.b_k.len() {
             return None;
         }
@@ -700,7 +866,11 @@ impl Odometry {
         self.last_pose = pose_c;
         self.last_cov = cov_c;
 
+        self.gyro_anchor = self.gyro_now.map(|g| (g, pose_c.rotation));
         if promote {
+            if let (Some(g), Some(p), Some((r_v, var))) = (self.gyro.as_mut(), prior, vision_rot) {
+                g.observe_bias(&p, &r_v, var);
+            }
             self.make_keyframe(cams, &rel, scale, m.pure_rotation, timestamp_ns);
             if first_pair {
                 self.state = State::Tracking { scale_known: true };
@@ -916,6 +1086,7 @@ impl Odometry {
         self.scratch.next.cov = self.last_cov;
         self.scratch.next.num_features = n;
         self.scratch.next.num_points = n_pts;
+        self.scratch.next.gyro = self.gyro_now;
         std::mem::swap(&mut self.kf, &mut self.scratch.next);
         self.stats.keyframes += 1;
         self.kf.ba_id = 0;

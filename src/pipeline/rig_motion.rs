@@ -27,8 +27,10 @@ use crate::geometry::ray_pairs::RayPairs;
 use crate::geometry::refine_generalized::{
     refine_generalized, GeneralizedEstimate, GeneralizedRefineOptions,
 };
+use crate::geometry::relpose_gyro::translation_given_rotation;
 use crate::geometry::rig::Rig;
 use crate::geometry::{EstimateError, RelPose};
+use nalgebra::Rotation3;
 
 /// One frame-set-to-frame-set motion.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -59,7 +61,13 @@ pub struct RigMotionEstimator {
     per_camera: bool,
     error: EpipolarError,
     mask: Vec<bool>,
+    /// Inlier subsets for the translation refinement given the rotation.
+    sub_1: Vec<Vector3<f64>>,
+    sub_2: Vec<Vector3<f64>>,
 }
+
+/// Hypotheses of the translation given the rotation.
+const GIVEN_ROTATION_ITERATIONS: usize = 96;
 
 /// `px` as an angle per camera: `px` over each camera's own focal length
 /// (the mean of `fx` and `fy`), radians.
@@ -119,7 +127,122 @@ impl RigMotionEstimator {
             per_camera,
             error,
             mask: Vec::with_capacity(1024),
+            sub_1: Vec::with_capacity(1024),
+            sub_2: Vec::with_capacity(1024),
         }
+    }
+
+    /// Motion with the rotation `r_2_1` given (module doc, "Given the
+    /// rotation"); `rot_var` is its per-axis variance (rad^2), which the
+    /// information carries. Sets the inlier mask.
+    pub fn estimate_given_rotation(
+        &mut self,
+        b_1: &[Vector3<f64>],
+        b_2: &[Vector3<f64>],
+        cam: &[u8],
+        r_2_1: &Rotation3<f64>,
+        rot_var: f64,
+    ) -> Result<RigMotion, EstimateError> {
+        self.mask.clear();
+        RayPairs::new(b_1, b_2, cam, &self.centres_rig)?;
+        let n = b_1.len();
+        if n < 8 {
+            return Err(EstimateError::TooFewPoints { got: n, need: 8 });
+        }
+        let thr = |i: usize| {
+            cam.get(i)
+                .and_then(|&k| self.thresholds_rad.get(usize::from(k)))
+                .copied()
+                .unwrap_or(0.0)
+        };
+        let r = r_2_1.matrix();
+        let rb = |i: usize| r * b_1[i].normalize();
+        let sampson = |t: &Vector3<f64>, i: usize| {
+            let (p, q) = (rb(i), b_2[i].normalize());
+            let d = t.cross(&p).norm_squared() + t.cross(&q).norm_squared();
+            t.dot(&p.cross(&q)).abs() / d.sqrt().max(1e-12)
+        };
+        let count = |t: &Vector3<f64>| (0..n).filter(|&i| sampson(t, i) <= thr(i)).count();
+        let rotation_only = (0..n)
+            .filter(|&i| (b_2[i].normalize() - rb(i)).norm() <= thr(i))
+            .count();
+        // Deterministic pair sampling (an LCG over the indices).
+        let mut state: u64 = 0x9e37_79b9_7f4a_7c15 ^ n as u64;
+        let mut next = |m: usize| {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 33) as usize) % m
+        };
+        let (mut best_t, mut best) = (Vector3::zeros(), 0usize);
+        for _ in 0..GIVEN_ROTATION_ITERATIONS {
+            let (i, j) = (next(n), next(n));
+            if i == j {
+                continue;
+            }
+            let ni = rb(i).cross(&b_2[i].normalize());
+            let nj = rb(j).cross(&b_2[j].normalize());
+            let t = ni.cross(&nj);
+            if !(t.norm() > 1e-12) {
+                continue;
+            }
+            let t = t.normalize();
+            let c = count(&t);
+            if c > best {
+                (best_t, best) = (t, c);
+            }
+        }
+        let mut info = SMatrix::<f64, 5, 5>::zeros();
+        for i in 0..3 {
+            info[(i, i)] = 1.0 / rot_var.max(1e-12);
+        }
+        if rotation_only >= best {
+            self.mask
+                .extend((0..n).map(|i| (b_2[i].normalize() - rb(i)).norm() <= thr(i)));
+            return Ok(RigMotion {
+                pose: RelPose {
+                    rotation: *r_2_1,
+                    translation: Vector3::zeros(),
+                },
+                num_inliers: rotation_only,
+                pure_rotation: true,
+                generalized: false,
+                information: info,
+            });
+        }
+        self.sub_1.clear();
+        self.sub_2.clear();
+        for i in (0..n).filter(|&i| sampson(&best_t, i) <= thr(i)) {
+            self.sub_1.push(b_1[i]);
+            self.sub_2.push(b_2[i]);
+        }
+        let t = translation_given_rotation(r_2_1, &self.sub_1, &self.sub_2)?;
+        self.mask.extend((0..n).map(|i| sampson(&t, i) <= thr(i)));
+        let num_inliers = self.mask.iter().filter(|&&m| m).count();
+        // Direction information of the inliers (Sampson residuals at the
+        // camera's angle over 3 as the bearing noise).
+        let b = crate::geometry::refine_central::tangent_basis(&t);
+        let mut dd = nalgebra::Matrix2::zeros();
+        for i in (0..n).filter(|&i| self.mask[i]) {
+            let (p, q) = (rb(i), b_2[i].normalize());
+            let s = (t.cross(&p).norm_squared() + t.cross(&q).norm_squared())
+                .sqrt()
+                .max(1e-12);
+            let g = b.transpose() * p.cross(&q) / s;
+            let sigma = (thr(i) / 3.0).max(1e-9);
+            dd += g * g.transpose() / (sigma * sigma);
+        }
+        info.fixed_view_mut::<2, 2>(3, 3).copy_from(&dd);
+        Ok(RigMotion {
+            pose: RelPose {
+                rotation: *r_2_1,
+                translation: t,
+            },
+            num_inliers,
+            pure_rotation: false,
+            generalized: false,
+            information: info,
+        })
     }
 
     /// Inlier angle per camera, radians (module doc).

@@ -54,7 +54,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Vector3};
 use serde_json::{json, Value};
 
 use super::bundle::{BaConfig, BaJob, BaStats, BaWorker};
@@ -64,7 +64,9 @@ use super::metric_scale::MetricStats;
 use super::odometry::{Odometry, OdometryStats};
 use super::options::PipelineOptions;
 use super::{FrameSource, PipelineError, PoseEstimate, PoseSink, PoseStatus, MAX_CAMERAS};
+use super::gyro::GyroIntegrator;
 use crate::geometry::rig::Rig;
+use crate::rig_file::ImuMount;
 
 #[path = "stages.rs"]
 mod stages;
@@ -163,6 +165,11 @@ pub struct ReplayReport {
     /// Trajectory units per metre in use at the end, and its relative sigma.
     pub units_per_m: f64,
     pub scale_sigma: f64,
+    /// The IMU was used (a mount was given and samples arrived).
+    pub imu: bool,
+    /// Mean over cameras and frames of the fraction of tracked features
+    /// kept from one frame to the next (None before two frames).
+    pub track_survival: Option<f64>,
     /// Published poses (if recorded).
     pub estimated: Vec<TimedPose>,
     /// Ground truth of every frame set read, relative to the first one.
@@ -184,6 +191,8 @@ impl ReplayReport {
             "resets": self.resets,
             "dropped": self.dropped,
             "flagged_frames": self.flagged_frames,
+            "imu": self.imu,
+            "track_survival": self.track_survival,
             "latency_ms": {
                 "p50": self.latency_ms.p50,
                 "p99": self.latency_ms.p99,
@@ -236,6 +245,11 @@ pub struct PipelineBuilder {
     clock_ns: Option<fn() -> u64>,
     hook: Option<Box<dyn Fn(Stage) + Send + Sync>>,
     pose_hook: Option<Box<PoseHook>>,
+    /// Where the IMU sits (`[imu]` of the rig file); None: samples ignored.
+    imu: Option<ImuMount>,
+    /// The rig axis that is down when the vehicle is level (gravity
+    /// alignment, `gyro` module doc).
+    down_rig: Vector3<f64>,
 }
 
 /// See [`PipelineBuilder::on_pose`].
@@ -252,7 +266,29 @@ impl PipelineBuilder {
             clock_ns: None,
             hook: None,
             pose_hook: None,
+            imu: None,
+            down_rig: Vector3::y(),
         }
+    }
+
+    /// Uses the frame sets' IMU samples with this mount (`[imu]` of the rig
+    /// file): gyro-predicted tracking, a gyro rotation prior, the bias from
+    /// vision, gravity alignment. `None` (the default): the samples are
+    /// ignored and everything is as without an IMU.
+    pub fn imu(mut self, mount: Option<ImuMount>) -> Self {
+        self.imu = mount;
+        self
+    }
+
+    /// The rig axis that points down when the vehicle is level (default
+    /// `+y`: camera 0's y, the default `[publish.mavlink]` mount's body z).
+    /// With the IMU, the world is rotated at start so that gravity lies
+    /// along this axis (`crate::publish::rig_pose` module doc).
+    pub fn gravity_down_rig(mut self, down_rig: Vector3<f64>) -> Self {
+        if down_rig.iter().all(|v| v.is_finite()) && down_rig.norm() > 1e-9 {
+            self.down_rig = down_rig.normalize();
+        }
+        self
     }
 
     /// The options of a service configuration (`&config::Config` converts
@@ -327,7 +363,10 @@ impl PipelineBuilder {
                     .map_err(|source| PipelineError::Tracker { camera: k, source })
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let odometry = Odometry::new(&self.opts, &self.rig);
+        let mut odometry = Odometry::new(&self.opts, &self.rig);
+        if let Some(m) = &self.imu {
+            odometry.set_imu(m, self.down_rig);
+        }
         Ok(Pipeline {
             frontends,
             odometry,
@@ -517,6 +556,11 @@ impl Pipeline {
             budgets.tracking,
             counters,
         );
+        source_stage.gyro = self
+            .b
+            .imu
+            .as_ref()
+            .map(|m| GyroIntegrator::new(m.r_rig_imu(), m.time_offset_ms));
         let publish = PublishStage::new(
             realtime,
             self.b.record,
@@ -646,6 +690,15 @@ impl Pipeline {
             metric_known: self.odometry.metric().is_metric(),
             units_per_m: self.odometry.metric().units_per_m(),
             scale_sigma: self.odometry.metric().sigma_rel(),
+            imu: self.odometry.imu_used(),
+            track_survival: {
+                let (sum, n) = self
+                    .frontends
+                    .iter()
+                    .filter_map(|f| f.survival())
+                    .fold((0.0, 0u64), |(s, n), (a, b)| (s + a, n + b));
+                (n > 0).then(|| sum / n as f64)
+            },
             estimated: outcome.estimated,
             ground_truth,
             ..ReplayReport::default()

@@ -10,14 +10,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender, TryRecvError, TrySendError};
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Rotation3};
 
 use super::{Counters, Late, PoseHook, TimedPose};
 use crate::pipeline::frontend::{CameraFeatures, CameraFrontend};
+use crate::pipeline::gyro::GyroIntegrator;
 use crate::pipeline::odometry::Odometry;
 use crate::pipeline::{
     FrameSource, PoseEstimate, PoseSink, PoseStatus, SinkError, SourceError, MAX_CAMERAS,
 };
+use crate::stream::ImuSample;
 use crate::track::GrayImage;
 
 /// Most latency samples kept (a ring beyond that).
@@ -35,6 +37,8 @@ pub(super) struct Budgets {
 pub(super) struct CamJob {
     slot: u64,
     image: GrayImage,
+    /// The gyro's `R_0_rig` at the frame set (tracking prediction).
+    r_gyro: Option<Rotation3<f64>>,
 }
 
 /// Driver -> estimation: a frame set entered, or a camera's result.
@@ -44,6 +48,9 @@ pub(super) enum ToEstimator {
         sequence: u64,
         timestamp_ns: u64,
         ingest: Instant,
+        /// The frame set's IMU samples (empty without an IMU or when it is
+        /// not used), moved on to the estimation's own integration.
+        imu: Vec<ImuSample>,
     },
     Tracked {
         slot: u64,
@@ -174,6 +181,10 @@ pub(super) struct SourceStage<'a> {
     /// Ground truth of every frame set read, relative to the first one.
     pub ground_truth: Vec<TimedPose>,
     pub error: Option<SourceError>,
+    /// The gyro for the trackers' prediction (raw rates: a bias of a few
+    /// tenths of a degree per second moves a prediction by far less than
+    /// a pixel per frame). `None`: no IMU, or not used.
+    pub gyro: Option<GyroIntegrator>,
 }
 
 impl<'a> SourceStage<'a> {
@@ -196,6 +207,7 @@ impl<'a> SourceStage<'a> {
             frames: 0,
             ground_truth: Vec::new(),
             error: None,
+            gyro: None,
         }
     }
 
@@ -234,11 +246,21 @@ impl<'a> SourceStage<'a> {
                 });
             }
         }
+        let (r_gyro, imu) = match self.gyro.as_mut() {
+            Some(g) => {
+                for s in &fs.imu {
+                    g.push(s);
+                }
+                (g.orientation_at_frame(fs.timestamp_ns), fs.imu)
+            }
+            None => (None, Vec::new()),
+        };
         let announce = ToEstimator::Announce {
             slot: self.slot,
             sequence: fs.sequence,
             timestamp_ns: fs.timestamp_ns,
             ingest: Instant::now(),
+            imu,
         };
         if ch.est_tx.send(announce).is_err() {
             return false;
@@ -249,6 +271,7 @@ impl<'a> SourceStage<'a> {
             let job = CamJob {
                 slot: self.slot,
                 image,
+                r_gyro,
             };
             if !self.realtime {
                 if tx.send(job).is_err() {
@@ -308,7 +331,8 @@ impl TrackingStage<'_> {
             let mut features = pool
                 .try_recv()
                 .unwrap_or_else(|_| CameraFeatures::with_capacity(k, self.max_features));
-            self.frontend.process(job.image.view(), &mut features);
+            self.frontend
+                .process_with_gyro(job.image.view(), job.r_gyro, &mut features);
             let busy = started.elapsed();
             if busy > self.budget {
                 self.counters.over_tracking.fetch_add(1, Ordering::Relaxed);
@@ -483,7 +507,11 @@ impl<'a> EstimationStage<'a> {
                     sequence,
                     timestamp_ns,
                     ingest,
+                    imu,
                 } => {
+                    // In order of the frame sets, also those that will be
+                    // skipped (realtime): the integration needs every sample.
+                    self.odometry.push_imu(&imu);
                     let n_cams = self.n_cams;
                     let mut p = self.free.pop().unwrap_or_else(|| Pending {
                         slot,

@@ -25,6 +25,12 @@
 //! complete, intact frame set is replayed, each skipped part is a warning,
 //! and `skipped_frames` (summary and JSON) counts the frame sets lost.
 //! `--strict` refuses such a bag instead.
+//!
+//! IMU: when the frame sets carry IMU samples and the rig file has an
+//! `[imu]` block, the pipeline uses them (`crate::pipeline::gyro`) and the
+//! JSON's `imu` is `true`; `--no-imu` ignores them (everything as without
+//! an IMU). The world is then gravity-aligned for the `[publish.mavlink]`
+//! mount (its body z axis in the rig is the down axis).
 
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
@@ -92,6 +98,9 @@ pub struct ReplayArgs {
     /// of salvaging what can be read of it.
     #[arg(long)]
     pub strict: bool,
+    /// Ignores the frame sets' IMU samples (for comparison).
+    #[arg(long)]
+    pub no_imu: bool,
 }
 
 /// A pose sink that advances the progress bar.
@@ -143,7 +152,9 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
             cfg.cameras = rig_cfg.cameras.clone();
             let n = source.frame_set_count();
             let skipped = source.skipped_counter();
-            let report = run_source(args, &cfg, &Rig::from_cameras(&rig_cfg.cameras), source, n)?;
+            let imu = rig_cfg.imu.clone().filter(|_| !args.no_imu);
+            let rig = Rig::from_cameras(&rig_cfg.cameras);
+            let report = run_source(args, &cfg, &rig, imu, source, n)?;
             skipped_frames = skipped.load(Ordering::Relaxed);
             report
         }
@@ -170,7 +181,7 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
             );
             let n = frames.len() as u64;
             let rig = rendered.renderer().rig().clone();
-            run_source(args, &cfg, &rig, MemorySource::new(frames), n)?
+            run_source(args, &cfg, &rig, None, MemorySource::new(frames), n)?
         }
     };
     if let Some(p) = &args.tum_gt {
@@ -215,6 +226,7 @@ fn run_source(
     args: &ReplayArgs,
     cfg: &Config,
     rig: &Rig,
+    imu: Option<crate::rig_file::ImuMount>,
     source: impl FrameSource,
     frames_hint: u64,
 ) -> Result<ReplayReport, CliError> {
@@ -223,9 +235,14 @@ fn run_source(
     } else {
         Mode::Offline
     };
+    // The rig axis along the mount's body z (down when level).
+    let r = &cfg.publish.mavlink.rotation_body_rig;
+    let down_rig = nalgebra::Vector3::new(r[2][0], r[2][1], r[2][2]);
     let builder = PipelineBuilder::from_config(cfg, rig)
         .mode(mode)
-        .pace_source(args.realtime);
+        .pace_source(args.realtime)
+        .imu(imu)
+        .gravity_down_rig(down_rig);
     let mut tum = match &args.tum {
         Some(p) => Some(
             TumFileSink::create(p).map_err(|e| format!("{}: cannot create: {e}", p.display()))?,
@@ -346,6 +363,12 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
     s.push_str(&format!(
         "flagged frame sets (scale unobserved or degraded): {} of {}\n",
         r.flagged_frames, r.published
+    ));
+    s.push_str(&format!(
+        "tracking: {} of the features kept frame to frame; IMU {}\n",
+        r.track_survival
+            .map_or("-".to_string(), |v| format!("{:.1} %", 100.0 * v)),
+        if r.imu { "used" } else { "not used" }
     ));
     s
 }

@@ -418,17 +418,18 @@ impl GravityAlignment {
         };
         let f_world = r0.inverse() * self.sum_0;
         if let Some(g) = Unit::try_new(-f_world, 1e-6) {
-            self.r_level_world = Rotation3::rotation_between(&g.into_inner(), &self.down_world.into_inner())
-                .unwrap_or_else(|| {
-                    // Opposite axes: half a turn about any perpendicular axis.
-                    let perp = g.cross(&Vector3::x());
-                    let axis = if perp.norm() > 1e-6 {
-                        perp
-                    } else {
-                        g.cross(&Vector3::z())
-                    };
-                    Rotation3::from_scaled_axis(axis.normalize() * std::f64::consts::PI)
-                });
+            self.r_level_world =
+                Rotation3::rotation_between(&g.into_inner(), &self.down_world.into_inner())
+                    .unwrap_or_else(|| {
+                        // Opposite axes: half a turn about any perpendicular axis.
+                        let perp = g.cross(&Vector3::x());
+                        let axis = if perp.norm() > 1e-6 {
+                            perp
+                        } else {
+                            g.cross(&Vector3::z())
+                        };
+                        Rotation3::from_scaled_axis(axis.normalize() * std::f64::consts::PI)
+                    });
         }
     }
 
@@ -597,7 +598,12 @@ impl GyroAid {
 
     /// Fuses a vision rotation `R_c_K` (per-axis variance `vision_var`)
     /// over the prior's interval into the bias (module doc).
-    pub fn observe_bias(&mut self, prior: &RotationPrior, r_c_k_vision: &Rotation3<f64>, vision_var: f64) {
+    pub fn observe_bias(
+        &mut self,
+        prior: &RotationPrior,
+        r_c_k_vision: &Rotation3<f64>,
+        vision_var: f64,
+    ) {
         let white = self.noise.angle_var(prior.dt_s, 0.0);
         if self.bias.update(
             &r_c_k_vision.inverse(),
@@ -752,7 +758,9 @@ mod tests {
         assert!(g.push(&bad).is_none());
         let r = g.orientation_at(60_000_000).unwrap();
         assert!((r.angle() - 0.06).abs() < 1e-12, "{}", r.angle());
-        assert!(g.orientation_at(45_000_000 + MAX_EXTRAPOLATION_NS + 1).is_none());
+        assert!(g
+            .orientation_at(45_000_000 + MAX_EXTRAPOLATION_NS + 1)
+            .is_none());
         assert!(g.orientation_at(-1).is_none());
         let mid = g.orientation_at(12_500_000).unwrap();
         assert!((mid.angle() - 0.0125).abs() < 1e-12);

@@ -533,6 +533,8 @@ impl Odometry {
             self.bridge_orientation();
             return self.pose_estimate(sequence, timestamp_ns, PoseStatus::LOST, 0, 0);
         }
+        // A restart after a failure begins at the gyro's orientation now.
+        self.bridge_orientation();
         self.gyro_anchor = self.gyro_now.map(|g| (g, self.last_pose.rotation));
         let (mut n, mut used) = (0usize, 0usize);
         for k in 0..self.settings.n_cams {
@@ -669,7 +671,8 @@ impl Odometry {
             let err = (p.r_c_k * v.pose.rotation.inverse()).angle();
             let gate = (GYRO_GATE_SIGMAS * (3.0 * (var + p.var)).sqrt()).max(GYRO_MIN_GATE_RAD);
             if err <= gate {
-                let fused = fuse_rotation_prior(&v.pose, &v.information, v.num_inliers, thr, floor, &p);
+                let fused =
+                    fuse_rotation_prior(&v.pose, &v.information, v.num_inliers, thr, floor, &p);
                 let mut m = v;
                 if let Some((pose, information)) = fused {
                     m.pose = pose;
@@ -690,7 +693,9 @@ impl Odometry {
             )
             .ok();
         match (vision, given) {
-            (v, Some(g)) if g.num_inliers >= min && g.num_inliers > v.map_or(0, |v| v.num_inliers) => {
+            (v, Some(g))
+                if g.num_inliers >= min && g.num_inliers > v.map_or(0, |v| v.num_inliers) =>
+            {
                 self.scratch.mask.clear();
                 self.scratch
                     .mask

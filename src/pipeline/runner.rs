@@ -60,11 +60,11 @@ use serde_json::{json, Value};
 use super::bundle::{BaConfig, BaJob, BaStats, BaWorker};
 use super::eval::{ate, ate_se3, path_length, rpe_rot_deg_per_m, scale_error_percent};
 use super::frontend::CameraFrontend;
+use super::gyro::GyroIntegrator;
 use super::metric_scale::MetricStats;
 use super::odometry::{Odometry, OdometryStats};
 use super::options::PipelineOptions;
 use super::{FrameSource, PipelineError, PoseEstimate, PoseSink, PoseStatus, MAX_CAMERAS};
-use super::gyro::GyroIntegrator;
 use crate::geometry::rig::Rig;
 use crate::rig_file::ImuMount;
 

@@ -209,6 +209,7 @@ mod tests {
     use crate::config::Rig;
     use crate::track::synth::{BlobTexture, RigidMotion};
     use crate::track::GrayImage;
+    use nalgebra::Vector3;
 
     #[test]
     fn bearings_are_unit_rig_vectors_sorted_by_id() {
@@ -240,6 +241,94 @@ mod tests {
             out.tracked as f64 > 0.8 * n as f64,
             "{} of {n}",
             out.tracked
+        );
+    }
+
+    /// The rig yaws back and forth at 200 deg/s (6.7 deg, about 45 px, per
+    /// frame, reversing every frame: the last motion predicts the wrong
+    /// way). The gyro's rotation starts the KLT within a pixel or two of
+    /// where it converges; the last motion is tens of pixels off and loses
+    /// most features.
+    #[test]
+    fn the_gyro_predicts_200_deg_per_s_to_a_pixel() {
+        use crate::pipeline::FrameSource;
+        use crate::sim::sources::{RotatingSky, SCENE_FRAME_NS};
+        let rig = Rig::builtin_uav();
+        let cam = &rig.cameras[0];
+        let step = 200f64.to_radians() / 30.0;
+        let angles = [0.0, step, 0.0, -step, 0.0, step];
+        let run = |gyro: bool| {
+            let mut sky = RotatingSky::new(&rig, Vector3::zeros(), angles.len() as u64, 4);
+            let mut fe = CameraFrontend::new(0, cam, TrackerOptions::default()).unwrap();
+            let mut out = CameraFeatures::default();
+            let (mut start_err, mut n, mut kept, mut alive) = (Vec::new(), 0, 0usize, 0usize);
+            for (i, a) in angles.iter().enumerate() {
+                let t = i as f64 * SCENE_FRAME_NS as f64 * 1e-9;
+                sky.rate_rad_s = if i == 0 {
+                    Vector3::zeros()
+                } else {
+                    Vector3::new(0.0, a / t, 0.0)
+                };
+                let r_0_rig = sky.pose(i as u64).rotation.to_rotation_matrix();
+                let before: Vec<_> = fe.tracker.features().to_vec();
+                let fs = sky.next_frame_set().unwrap().unwrap();
+                let flow = fe.flow_px;
+                let last = fe.last_gyro;
+                fe.process_with_gyro(fs.images[0].view(), gyro.then_some(r_0_rig), &mut out);
+                if i == 0 {
+                    continue;
+                }
+                alive += before.len();
+                kept += out.tracked;
+                // Start error: the prediction against the converged track.
+                let r_cc =
+                    last.map(|b| cam.r_rig_cam.inverse() * r_0_rig.inverse() * b * cam.r_rig_cam);
+                for r in fe
+                    .tracker
+                    .results()
+                    .iter()
+                    .filter(|r| r.status == TrackStatus::Tracked)
+                {
+                    let guess = match r_cc {
+                        Some(rc) if gyro => {
+                            let p = Vector2::new(f64::from(r.prev[0]), f64::from(r.prev[1]));
+                            let q = cam
+                                .model
+                                .project(&(rc * cam.model.unproject(&p).unwrap()))
+                                .unwrap();
+                            [q.x as f32, q.y as f32]
+                        }
+                        _ => [r.prev[0] + flow[0], r.prev[1] + flow[1]],
+                    };
+                    start_err.push(
+                        ((guess[0] - r.curr[0]).powi(2) + (guess[1] - r.curr[1]).powi(2)).sqrt(),
+                    );
+                    n += 1;
+                }
+            }
+            let med = if start_err.is_empty() {
+                f32::INFINITY
+            } else {
+                median(&mut start_err)
+            };
+            (med, kept as f64 / alive.max(1) as f64, n)
+        };
+        let (err_gyro, kept_gyro, n_gyro) = run(true);
+        let (err_flow, kept_flow, _) = run(false);
+        eprintln!(
+            "start error median: gyro {err_gyro:.2} px, last motion {err_flow:.2} px; \
+             kept: gyro {kept_gyro:.3}, last motion {kept_flow:.3}"
+        );
+        assert!(n_gyro > 200, "{n_gyro}");
+        assert!(err_gyro < 1.5, "gyro start error {err_gyro} px");
+        assert!(kept_gyro > 0.8, "gyro kept {kept_gyro}");
+        assert!(
+            kept_flow < kept_gyro - 0.2,
+            "last motion kept {kept_flow} vs {kept_gyro}"
+        );
+        assert!(
+            err_flow.is_infinite() || err_flow > 10.0 * err_gyro,
+            "{err_flow} vs {err_gyro}"
         );
     }
 

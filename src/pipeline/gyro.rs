@@ -803,6 +803,51 @@ mod tests {
         assert!(err < 5e-4, "bias error {err} rad/s");
     }
 
+    /// A vision rotation off by 0.3 deg with 0.2 deg of uncertainty, a
+    /// gyro prior at the truth with 0.02 deg: the fusion lands near the
+    /// gyro; with a vague prior it stays near vision.
+    #[test]
+    fn the_prior_pulls_the_rotation_by_its_weight() {
+        let truth = Rotation3::from_euler_angles(0.02, 0.1, -0.05);
+        let off = Rotation3::from_scaled_axis(Vector3::new(0.3f64.to_radians(), 0.0, 0.0));
+        let vision = RelPose {
+            rotation: off * truth,
+            translation: Vector3::new(0.0, 0.0, 1.0),
+        };
+        let sigma_v = 0.2f64.to_radians();
+        let mut info = SMatrix::<f64, 5, 5>::identity() * 1e4;
+        for i in 0..3 {
+            info[(i, i)] = 1.0 / (sigma_v * sigma_v);
+        }
+        let fuse = |sigma_g: f64| {
+            let prior = RotationPrior {
+                r_c_k: truth,
+                var: sigma_g * sigma_g,
+                dt_s: 0.3,
+            };
+            let (p, i) = fuse_rotation_prior(&vision, &info, 200, 1e-3, 0.0, &prior).unwrap();
+            ((p.rotation * truth.inverse()).angle().to_degrees(), i)
+        };
+        let (tight, i) = fuse(0.02f64.to_radians());
+        assert!(tight < 0.01, "{tight} deg");
+        assert!(i[(0, 0)] > info[(0, 0)] * 50.0);
+        let (vague, _) = fuse(5f64.to_radians());
+        assert!((vague - 0.3).abs() < 0.01, "{vague} deg");
+        assert!(fuse_rotation_prior(
+            &vision,
+            &info,
+            200,
+            1e-3,
+            0.0,
+            &RotationPrior {
+                r_c_k: truth,
+                var: 0.0,
+                dt_s: 0.3
+            }
+        )
+        .is_none());
+    }
+
     #[test]
     fn gravity_alignment_levels_a_tilted_start() {
         let tilt = Rotation3::from_euler_angles(10f64.to_radians(), 0.0, 0.0);

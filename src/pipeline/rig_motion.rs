@@ -503,6 +503,43 @@ mod tests {
         }
     }
 
+    /// With the true rotation, two-point hypotheses find the translation
+    /// among 40 % gross outliers; the outliers are rejected; with no
+    /// translation at all the motion is a pure rotation.
+    #[test]
+    fn the_translation_given_the_rotation_survives_outliers() {
+        let rig = two_camera_rig(500.0, 500.0);
+        let mut s = scene(&rig, [0.0, 0.0], 5);
+        let r = Rotation3::from_euler_angles(0.01, 0.03, -0.02);
+        let t_true = Vector3::new(0.1, -0.05, 0.28).normalize();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let n = s.b_2.len();
+        for i in (0..n).filter(|i| i % 5 < 2) {
+            let v = Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 1.0);
+            s.b_2[i] = (s.b_2[i] + v * 0.2).normalize();
+        }
+        let mut est = RigMotionEstimator::new(&config(), &rig);
+        let m = est
+            .estimate_given_rotation(&s.b_1, &s.b_2, &s.cam, &r, 1e-8)
+            .unwrap();
+        assert!(!m.pure_rotation);
+        let err_deg = m.pose.translation.angle(&t_true).to_degrees();
+        assert!(err_deg < 1.0, "direction error {err_deg} deg");
+        let mask = est.inliers();
+        let wrong = (0..n).filter(|&i| mask[i] == (i % 5 < 2)).count();
+        assert!(wrong < n / 20, "{wrong} misclassified of {n}");
+        assert!(m.information[(0, 0)] > 1e7 && m.information[(3, 3)] > 0.0);
+        // Pure rotation: b_2 = R b_1.
+        let b_2: Vec<_> = s.b_1.iter().map(|b| r * b).collect();
+        let m = est
+            .estimate_given_rotation(&s.b_1, &b_2, &s.cam, &r, 1e-8)
+            .unwrap();
+        assert!(m.pure_rotation && m.num_inliers == n, "{m:?}");
+        assert!(est
+            .estimate_given_rotation(&s.b_1[..5], &b_2[..5], &s.cam[..5], &r, 1e-8)
+            .is_err());
+    }
+
     #[test]
     fn each_camera_takes_its_own_focal_for_the_threshold() {
         // A wide (200 px, front) and a narrow (800 px, side) lens: 1.5 px

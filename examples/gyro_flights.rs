@@ -11,6 +11,8 @@
 //! cargo run --release --example gyro_flights -- --trajectory FLIGHT.tum \
 //!     --trajectory-scale 0.3 --mount 0.7071068,0,0,0.7071068 --frames 600 ...
 //! ```
+//! `--start-frame S` renders frame sets `S..S+frames` (a later piece of the
+//! flight; the IMU starts one second earlier).
 //!
 //! IMU figures (per axis): gyro white noise 1.7e-4 rad/s/sqrt(Hz) (0.01
 //! deg/s/sqrt(Hz): ICM-20602/20689 datasheets give 0.004-0.006, vibration
@@ -66,6 +68,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let trajectory = value(&args, "--trajectory").unwrap_or_else(|| "aggressive".into());
     let frames: u64 = value(&args, "--frames").map_or(Ok(600), |s| s.parse())?;
+    let start: u64 = value(&args, "--start-frame").map_or(Ok(0), |s| s.parse())?;
     let seed: u64 = value(&args, "--seed").map_or(Ok(3), |s| s.parse())?;
     let scale: f64 = value(&args, "--trajectory-scale").map_or(Ok(1.0), |s| s.parse())?;
     let fps = 30.0;
@@ -139,7 +142,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t0 = std::time::Instant::now();
     let mut buffers = renderer.new_buffers();
     let mut sets = Vec::with_capacity(frames as usize);
-    for n in 0..frames {
+    for n in start..start + frames {
         let (t_s, pose) = renderer.render_frame_set(&*flight, n, fps, &mut buffers);
         let images = buffers
             .iter()
@@ -159,7 +162,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let times: Vec<u64> = sets.iter().map(|f| f.timestamp_ns).collect();
     let t_end = *times.last().unwrap_or(&0) as f64 * 1e-9;
-    let samples = synthesize(&*flight, &spec, 0.0, t_end);
+    // From one second before the first frame set (the IMU runs before).
+    let t_start = (start as f64 / fps - 1.0).max(0.0);
+    let samples = synthesize(&*flight, &spec, t_start, t_end);
     for (f, s) in sets.iter_mut().zip(split_by_frames(&samples, &times)) {
         f.imu = s;
     }

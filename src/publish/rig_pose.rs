@@ -20,7 +20,15 @@
 //!    256        (size, alignment 8)
 //! ```
 //! Frames: world = rig frame at the first frame set (x right, y down, z
-//! forward of camera 0), as [`PoseEstimate`] carries it. The position's
+//! forward of camera 0), as [`PoseEstimate`] carries it. With the IMU
+//! (`crate::pipeline::gyro`), that frame is rotated at start by the
+//! smallest rotation that puts gravity (the accelerometer's mean over the
+//! first second, the take-off hover) along the rig's level down axis (`+y`
+//! for the default `[publish.mavlink]` mount, whose body z is rig y): the
+//! world keeps the first frame set's heading and its down is gravity's, so
+//! the MAVLink local frame (`crate::publish::mavlink`, `T_N_W =
+//! T_body_rig`) is NED up to yaw even after a tilted start. Without the IMU
+//! it is level only if the first frame set was. The position's
 //! scale is the one fixed by `estimator.initial_baseline_m` until a metric
 //! source exists; the scale-unobserved bit says when even that is unsure.
 //! The iceoryx2 type name is `RigPose`, so a subscriber in another language

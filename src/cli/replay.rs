@@ -152,7 +152,7 @@ pub fn run(args: &ReplayArgs) -> Result<ReplayReport, CliError> {
             cfg.cameras = rig_cfg.cameras.clone();
             let n = source.frame_set_count();
             let skipped = source.skipped_counter();
-            let imu = rig_cfg.imu.clone().filter(|_| !args.no_imu);
+            let imu = rig_cfg.imu.filter(|_| !args.no_imu);
             let rig = Rig::from_cameras(&rig_cfg.cameras);
             let report = run_source(args, &cfg, &rig, imu, source, n)?;
             skipped_frames = skipped.load(Ordering::Relaxed);

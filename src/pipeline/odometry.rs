@@ -338,6 +338,9 @@ fn inlier_threshold_rad(per_cam: &[usize; MAX_CAMERAS], threshold_rad: &[f64; MA
 /// accepted, as a fraction of the keyframe distance (plus 2 cm).
 const MAX_REFINE_SHIFT: f64 = 0.3;
 
+/// A vision rotation `R_c_K` and its per-axis variance (rad^2).
+type VisionRotation = (nalgebra::Rotation3<f64>, f64);
+
 /// The scale of one frame set and how it was obtained.
 #[derive(Debug, Clone, Copy)]
 struct ScaleChoice {
@@ -648,7 +651,7 @@ impl Odometry {
         &mut self,
         vision: Result<RigMotion, crate::geometry::EstimateError>,
         prior: Option<RotationPrior>,
-    ) -> Option<(RigMotion, Option<(nalgebra::Rotation3<f64>, f64)>)> {
+    ) -> Option<(RigMotion, Option<VisionRotation>)> {
         self.scratch.mask.clear();
         if vision.is_ok() {
             self.scratch

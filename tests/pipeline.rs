@@ -65,11 +65,13 @@ fn run_offline_reports_json_and_writes_tum() {
             "flagged_frames",
             "frame_sets_per_s",
             "frames",
+            "imu",
             "latency_ms",
             "path_length_m",
             "resets",
             "rpe_rot_deg_per_m",
-            "scale_error_percent"
+            "scale_error_percent",
+            "track_survival"
         ]
     );
     // A pure rotation has no path: ATE percent is null, not NaN.

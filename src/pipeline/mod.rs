@@ -56,6 +56,7 @@ pub mod calibrate_imu;
 pub mod covariance;
 pub mod eval;
 pub mod frontend;
+pub mod gyro;
 pub mod metric_scale;
 pub mod odometry;
 pub mod options;

@@ -27,8 +27,10 @@ use crate::geometry::ray_pairs::RayPairs;
 use crate::geometry::refine_generalized::{
     refine_generalized, GeneralizedEstimate, GeneralizedRefineOptions,
 };
+use crate::geometry::relpose_gyro::translation_given_rotation;
 use crate::geometry::rig::Rig;
 use crate::geometry::{EstimateError, RelPose};
+use nalgebra::Rotation3;
 
 /// One frame-set-to-frame-set motion.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -59,7 +61,13 @@ pub struct RigMotionEstimator {
     per_camera: bool,
     error: EpipolarError,
     mask: Vec<bool>,
+    /// Inlier subsets for the translation refinement given the rotation.
+    sub_1: Vec<Vector3<f64>>,
+    sub_2: Vec<Vector3<f64>>,
 }
+
+/// Hypotheses of the translation given the rotation.
+const GIVEN_ROTATION_ITERATIONS: usize = 96;
 
 /// `px` as an angle per camera: `px` over each camera's own focal length
 /// (the mean of `fx` and `fy`), radians.
@@ -119,7 +127,122 @@ impl RigMotionEstimator {
             per_camera,
             error,
             mask: Vec::with_capacity(1024),
+            sub_1: Vec::with_capacity(1024),
+            sub_2: Vec::with_capacity(1024),
         }
+    }
+
+    /// Motion with the rotation `r_2_1` given (module doc, "Given the
+    /// rotation"); `rot_var` is its per-axis variance (rad^2), which the
+    /// information carries. Sets the inlier mask.
+    pub fn estimate_given_rotation(
+        &mut self,
+        b_1: &[Vector3<f64>],
+        b_2: &[Vector3<f64>],
+        cam: &[u8],
+        r_2_1: &Rotation3<f64>,
+        rot_var: f64,
+    ) -> Result<RigMotion, EstimateError> {
+        self.mask.clear();
+        RayPairs::new(b_1, b_2, cam, &self.centres_rig)?;
+        let n = b_1.len();
+        if n < 8 {
+            return Err(EstimateError::TooFewPoints { got: n, need: 8 });
+        }
+        let thr = |i: usize| {
+            cam.get(i)
+                .and_then(|&k| self.thresholds_rad.get(usize::from(k)))
+                .copied()
+                .unwrap_or(0.0)
+        };
+        let r = r_2_1.matrix();
+        let rb = |i: usize| r * b_1[i].normalize();
+        let sampson = |t: &Vector3<f64>, i: usize| {
+            let (p, q) = (rb(i), b_2[i].normalize());
+            let d = t.cross(&p).norm_squared() + t.cross(&q).norm_squared();
+            t.dot(&p.cross(&q)).abs() / d.sqrt().max(1e-12)
+        };
+        let count = |t: &Vector3<f64>| (0..n).filter(|&i| sampson(t, i) <= thr(i)).count();
+        let rotation_only = (0..n)
+            .filter(|&i| (b_2[i].normalize() - rb(i)).norm() <= thr(i))
+            .count();
+        // Deterministic pair sampling (an LCG over the indices).
+        let mut state: u64 = 0x9e37_79b9_7f4a_7c15 ^ n as u64;
+        let mut next = |m: usize| {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 33) as usize) % m
+        };
+        let (mut best_t, mut best) = (Vector3::zeros(), 0usize);
+        for _ in 0..GIVEN_ROTATION_ITERATIONS {
+            let (i, j) = (next(n), next(n));
+            if i == j {
+                continue;
+            }
+            let ni = rb(i).cross(&b_2[i].normalize());
+            let nj = rb(j).cross(&b_2[j].normalize());
+            let t = ni.cross(&nj);
+            if !(t.norm() > 1e-12) {
+                continue;
+            }
+            let t = t.normalize();
+            let c = count(&t);
+            if c > best {
+                (best_t, best) = (t, c);
+            }
+        }
+        let mut info = SMatrix::<f64, 5, 5>::zeros();
+        for i in 0..3 {
+            info[(i, i)] = 1.0 / rot_var.max(1e-12);
+        }
+        if rotation_only >= best {
+            self.mask
+                .extend((0..n).map(|i| (b_2[i].normalize() - rb(i)).norm() <= thr(i)));
+            return Ok(RigMotion {
+                pose: RelPose {
+                    rotation: *r_2_1,
+                    translation: Vector3::zeros(),
+                },
+                num_inliers: rotation_only,
+                pure_rotation: true,
+                generalized: false,
+                information: info,
+            });
+        }
+        self.sub_1.clear();
+        self.sub_2.clear();
+        for i in (0..n).filter(|&i| sampson(&best_t, i) <= thr(i)) {
+            self.sub_1.push(b_1[i]);
+            self.sub_2.push(b_2[i]);
+        }
+        let t = translation_given_rotation(r_2_1, &self.sub_1, &self.sub_2)?;
+        self.mask.extend((0..n).map(|i| sampson(&t, i) <= thr(i)));
+        let num_inliers = self.mask.iter().filter(|&&m| m).count();
+        // Direction information of the inliers (Sampson residuals at the
+        // camera's angle over 3 as the bearing noise).
+        let b = crate::geometry::refine_central::tangent_basis(&t);
+        let mut dd = nalgebra::Matrix2::zeros();
+        for i in (0..n).filter(|&i| self.mask[i]) {
+            let (p, q) = (rb(i), b_2[i].normalize());
+            let s = (t.cross(&p).norm_squared() + t.cross(&q).norm_squared())
+                .sqrt()
+                .max(1e-12);
+            let g = b.transpose() * p.cross(&q) / s;
+            let sigma = (thr(i) / 3.0).max(1e-9);
+            dd += g * g.transpose() / (sigma * sigma);
+        }
+        info.fixed_view_mut::<2, 2>(3, 3).copy_from(&dd);
+        Ok(RigMotion {
+            pose: RelPose {
+                rotation: *r_2_1,
+                translation: t,
+            },
+            num_inliers,
+            pure_rotation: false,
+            generalized: false,
+            information: info,
+        })
     }
 
     /// Inlier angle per camera, radians (module doc).
@@ -378,6 +501,43 @@ mod tests {
             ransac_threshold_px: 1.5,
             ..EstimatorConfig::default()
         }
+    }
+
+    /// With the true rotation, two-point hypotheses find the translation
+    /// among 40 % gross outliers; the outliers are rejected; with no
+    /// translation at all the motion is a pure rotation.
+    #[test]
+    fn the_translation_given_the_rotation_survives_outliers() {
+        let rig = two_camera_rig(500.0, 500.0);
+        let mut s = scene(&rig, [0.0, 0.0], 5);
+        let r = Rotation3::from_euler_angles(0.01, 0.03, -0.02);
+        let t_true = Vector3::new(0.1, -0.05, 0.28).normalize();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let n = s.b_2.len();
+        for i in (0..n).filter(|i| i % 5 < 2) {
+            let v = Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 1.0);
+            s.b_2[i] = (s.b_2[i] + v * 0.2).normalize();
+        }
+        let mut est = RigMotionEstimator::new(&config(), &rig);
+        let m = est
+            .estimate_given_rotation(&s.b_1, &s.b_2, &s.cam, &r, 1e-8)
+            .unwrap();
+        assert!(!m.pure_rotation);
+        let err_deg = m.pose.translation.angle(&t_true).to_degrees();
+        assert!(err_deg < 1.0, "direction error {err_deg} deg");
+        let mask = est.inliers();
+        let wrong = (0..n).filter(|&i| mask[i] == (i % 5 < 2)).count();
+        assert!(wrong < n / 20, "{wrong} misclassified of {n}");
+        assert!(m.information[(0, 0)] > 1e7 && m.information[(3, 3)] > 0.0);
+        // Pure rotation: b_2 = R b_1.
+        let b_2: Vec<_> = s.b_1.iter().map(|b| r * b).collect();
+        let m = est
+            .estimate_given_rotation(&s.b_1, &b_2, &s.cam, &r, 1e-8)
+            .unwrap();
+        assert!(m.pure_rotation && m.num_inliers == n, "{m:?}");
+        assert!(est
+            .estimate_given_rotation(&s.b_1[..5], &b_2[..5], &s.cam[..5], &r, 1e-8)
+            .is_err());
     }
 
     #[test]

@@ -28,6 +28,26 @@
 //! so is a segment whose true path is under [`SCALE_MIN_PATH_M`] (a hover:
 //! its ratio means nothing).
 //!
+//! # Per-segment scale check ([`scale_segments`])
+//! The same segments as the scale error (same cut, same tail and hover
+//! rules). A segment is **within 5 %** when `|ratio - 1| <= 0.05`, and
+//! **flagged** when more than half of its frame sets were published with the
+//! `SCALE_UNOBSERVED` or the `DEGRADED` bit. `unflagged_outside_5_percent`
+//! counts the segments that are neither: a scale error the autopilot was not
+//! told about. The target is zero.
+//!
+//! # Position NEES ([`nees_position`])
+//! The published position covariance `P` (the 3x3 block of the pose's
+//! covariance) is of the position in the world frame of the first frame set,
+//! in metres once the scale is known. The ground truth is expressed the same
+//! way (relative to the first frame set), so the error is `e = p_est - p_gt`
+//! with **no alignment**: the first pose anchors both. Per frame
+//! `nees = e^T P^-1 e`, chi-square with 3 degrees of freedom for a consistent
+//! covariance; the figure is the mean of `nees / 3` (about 1 when
+//! consistent, >> 1 overconfident, << 1 too pessimistic) and the fraction of
+//! frames with `nees <=` [`CHI2_3_95`]. Frames whose `P` is not positive
+//! definite (the anchor pose itself) are left out.
+//!
 //! # RPE rotation ([`rpe_rot_deg_per_m`])
 //! For every frame `i`, the first later frame `j` at least `delta_m` metres
 //! further along the ground-truth path: the angle of
@@ -44,6 +64,7 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Vector3};
+use serde_json::{json, Value};
 
 use super::{PoseEstimate, PoseSink, PoseStatus, SinkError};
 use crate::geometry::rotation_angle_between_deg;
@@ -193,6 +214,62 @@ pub const SCALE_SEGMENT_S: f64 = 10.0;
 /// Least true path length of a segment [`scale_error_percent`] uses, metres.
 pub const SCALE_MIN_PATH_M: f64 = 0.1;
 
+/// One usable segment of the scale checks (module doc).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Segment {
+    /// Estimated / true path length.
+    ratio: f64,
+    /// Frame sets in the segment, and how many were flagged.
+    frames: usize,
+    flagged: usize,
+}
+
+/// The usable [`SCALE_SEGMENT_S`] segments (module doc, "Scale error");
+/// `flagged[i]` is frame `i`'s flag (all false when `flagged` is empty).
+fn segments(
+    timestamps_ns: &[u64],
+    est: &[Isometry3<f64>],
+    gt: &[Isometry3<f64>],
+    flagged: &[bool],
+) -> Vec<Segment> {
+    let n = timestamps_ns.len();
+    if est.len() != n || gt.len() != n || n < 2 || !(flagged.is_empty() || flagged.len() == n) {
+        return Vec::new();
+    }
+    let seg_ns = (SCALE_SEGMENT_S * 1e9) as u64;
+    let t0 = timestamps_ns[0];
+    let segment = |i: usize| (timestamps_ns[i].saturating_sub(t0) / seg_ns) as usize;
+    let count = segment(n - 1) + 1;
+    // Per segment: estimated length, true length, first and last time,
+    // frames, flagged frames.
+    let mut segs = vec![(0.0f64, 0.0f64, u64::MAX, 0u64, 0usize, 0usize); count];
+    for i in 0..n {
+        let s = &mut segs[segment(i)];
+        s.2 = s.2.min(timestamps_ns[i]);
+        s.3 = s.3.max(timestamps_ns[i]);
+        s.4 += 1;
+        s.5 += usize::from(flagged.get(i).copied().unwrap_or(false));
+        if i + 1 < n {
+            s.0 += (est[i + 1].translation.vector - est[i].translation.vector).norm();
+            s.1 += (gt[i + 1].translation.vector - gt[i].translation.vector).norm();
+        }
+    }
+    segs.iter()
+        .enumerate()
+        .filter(|(k, s)| {
+            let span_s = s.3.saturating_sub(s.2) as f64 * 1e-9;
+            (count == 1 || *k + 1 < count || span_s >= 0.5 * SCALE_SEGMENT_S)
+                && s.1 >= SCALE_MIN_PATH_M
+        })
+        .map(|(_, s)| Segment {
+            ratio: s.0 / s.1,
+            frames: s.4,
+            flagged: s.5,
+        })
+        .filter(|s| s.ratio.is_finite())
+        .collect()
+}
+
 /// Median over [`SCALE_SEGMENT_S`] segments of `|estimated / true path
 /// length - 1| * 100` (module doc); `timestamps_ns[i]` is the time of
 /// `est[i]` and `gt[i]` (increasing). `None` without a usable segment.
@@ -201,35 +278,9 @@ pub fn scale_error_percent(
     est: &[Isometry3<f64>],
     gt: &[Isometry3<f64>],
 ) -> Option<f64> {
-    let n = timestamps_ns.len();
-    if est.len() != n || gt.len() != n || n < 2 {
-        return None;
-    }
-    let seg_ns = (SCALE_SEGMENT_S * 1e9) as u64;
-    let t0 = timestamps_ns[0];
-    let segment = |i: usize| (timestamps_ns[i].saturating_sub(t0) / seg_ns) as usize;
-    let count = segment(n - 1) + 1;
-    // Per segment: estimated length, true length, first and last time.
-    let mut segs = vec![(0.0f64, 0.0f64, u64::MAX, 0u64); count];
-    for i in 0..n {
-        let s = &mut segs[segment(i)];
-        s.2 = s.2.min(timestamps_ns[i]);
-        s.3 = s.3.max(timestamps_ns[i]);
-        if i + 1 < n {
-            s.0 += (est[i + 1].translation.vector - est[i].translation.vector).norm();
-            s.1 += (gt[i + 1].translation.vector - gt[i].translation.vector).norm();
-        }
-    }
-    let mut errors: Vec<f64> = segs
+    let mut errors: Vec<f64> = segments(timestamps_ns, est, gt, &[])
         .iter()
-        .enumerate()
-        .filter(|(k, s)| {
-            let span_s = s.3.saturating_sub(s.2) as f64 * 1e-9;
-            (count == 1 || *k + 1 < count || span_s >= 0.5 * SCALE_SEGMENT_S)
-                && s.1 >= SCALE_MIN_PATH_M
-        })
-        .map(|(_, s)| (s.0 / s.1 - 1.0).abs() * 100.0)
-        .filter(|e| e.is_finite())
+        .map(|s| (s.ratio - 1.0).abs() * 100.0)
         .collect();
     if errors.is_empty() {
         return None;
@@ -240,6 +291,121 @@ pub fn scale_error_percent(
         errors[m / 2]
     } else {
         0.5 * (errors[m / 2 - 1] + errors[m / 2])
+    })
+}
+
+/// Largest `|ratio - 1|` a segment of [`scale_segments`] may have to count
+/// as within tolerance.
+pub const SEGMENT_TOLERANCE: f64 = 0.05;
+
+/// Result of [`scale_segments`] (module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ScaleSegments {
+    pub count: usize,
+    pub within_5_percent: usize,
+    pub flagged: usize,
+    pub unflagged_outside_5_percent: usize,
+}
+
+impl ScaleSegments {
+    pub fn to_json(&self) -> Value {
+        json!({
+            "count": self.count,
+            "within_5_percent": self.within_5_percent,
+            "flagged": self.flagged,
+            "unflagged_outside_5_percent": self.unflagged_outside_5_percent,
+        })
+    }
+}
+
+/// The per-segment scale check (module doc); `flagged[i]`: frame `i` was
+/// published with the scale-unobserved or the degraded bit. `None` without
+/// a usable segment or with mismatched lengths.
+pub fn scale_segments(
+    timestamps_ns: &[u64],
+    est: &[Isometry3<f64>],
+    gt: &[Isometry3<f64>],
+    flagged: &[bool],
+) -> Option<ScaleSegments> {
+    if flagged.len() != timestamps_ns.len() {
+        return None;
+    }
+    let segs = segments(timestamps_ns, est, gt, flagged);
+    if segs.is_empty() {
+        return None;
+    }
+    let mut out = ScaleSegments {
+        count: segs.len(),
+        ..ScaleSegments::default()
+    };
+    for s in &segs {
+        let within = (s.ratio - 1.0).abs() <= SEGMENT_TOLERANCE;
+        let is_flagged = 2 * s.flagged > s.frames;
+        out.within_5_percent += usize::from(within);
+        out.flagged += usize::from(is_flagged);
+        out.unflagged_outside_5_percent += usize::from(!within && !is_flagged);
+    }
+    Some(out)
+}
+
+/// The 95 % quantile of the chi-square distribution with 3 degrees of
+/// freedom.
+pub const CHI2_3_95: f64 = 7.814_727_903_251_178;
+
+/// Result of [`nees_position`] (module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Nees {
+    /// Mean of `e^T P^-1 e / 3`.
+    pub mean: f64,
+    /// Fraction of frames with `e^T P^-1 e <= CHI2_3_95`.
+    pub within_95: f64,
+    /// Frames used.
+    pub frames: usize,
+}
+
+impl Nees {
+    pub fn to_json(&self) -> Value {
+        json!({
+            "mean": self.mean,
+            "within_95_percent": self.within_95,
+            "frames": self.frames,
+        })
+    }
+}
+
+/// `e^T P^-1 e` of one position error and covariance; `None` when `P` is
+/// not positive definite or the result not finite.
+pub fn nees3(error: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<f64> {
+    let sym = (cov + cov.transpose()) * 0.5;
+    let ch = sym.cholesky()?;
+    let v = error.dot(&ch.solve(error));
+    (v.is_finite() && v >= 0.0).then_some(v)
+}
+
+/// The position NEES of `est` (with its published position covariances
+/// `cov`) against `gt`, both in the world frame of the first frame set, no
+/// alignment (module doc). `None` when no frame has a usable covariance.
+pub fn nees_position(
+    est: &[Isometry3<f64>],
+    cov: &[Matrix3<f64>],
+    gt: &[Isometry3<f64>],
+) -> Option<Nees> {
+    if est.len() != gt.len() || cov.len() != gt.len() {
+        return None;
+    }
+    let (mut sum, mut inside, mut frames) = (0.0, 0usize, 0usize);
+    for ((e, p), g) in est.iter().zip(cov).zip(gt) {
+        let err = e.translation.vector - g.translation.vector;
+        if let Some(v) = nees3(&err, p) {
+            sum += v / 3.0;
+            inside += usize::from(v <= CHI2_3_95);
+            frames += 1;
+        }
+    }
+    (frames > 0).then(|| Nees {
+        mean: sum / frames as f64,
+        within_95: inside as f64 / frames as f64,
+        frames,
     })
 }
 
@@ -570,6 +736,117 @@ mod tests {
         let still = vec![Isometry3::identity(); 50];
         assert!(scale_error_percent(&ts[..50], &still, &still).is_none());
         assert!(scale_error_percent(&ts[..1], &gt[..1], &gt[..1]).is_none());
+    }
+
+    /// A path along `gt` whose step `i -> i+1` is scaled by `factor(t_i)`.
+    fn rescaled(gt: &[Isometry3<f64>], factor: impl Fn(f64) -> f64) -> Vec<Isometry3<f64>> {
+        let mut out = vec![gt[0]];
+        for i in 1..gt.len() {
+            let step = gt[i].translation.vector - gt[i - 1].translation.vector;
+            let prev = out[i - 1].translation.vector;
+            let f = factor((i - 1) as f64 * 0.1);
+            out.push(Isometry3::from_parts(
+                Translation3::from(prev + f * step),
+                gt[i].rotation,
+            ));
+        }
+        out
+    }
+
+    #[test]
+    fn scale_segments_count_an_unflagged_error_and_forgive_a_flagged_one() {
+        // 40 s at 10 Hz: segments of 10 s scaled 1.0, 1.1 (unflagged), 0.7
+        // (flagged in 60 % of its frames), 1.03 (flagged in 40 %).
+        let ts: Vec<u64> = (0..400).map(|i| 5_000_000_000 + i * 100_000_000).collect();
+        let gt: Vec<Isometry3<f64>> = (0..400)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                Isometry3::translation(t.sin(), 0.2 * t, (0.5 * t).cos())
+            })
+            .collect();
+        let est = rescaled(&gt, |t| match t {
+            t if t < 10.0 => 1.0,
+            t if t < 20.0 => 1.1,
+            t if t < 30.0 => 0.7,
+            _ => 1.03,
+        });
+        let flagged: Vec<bool> = (0..400)
+            .map(|i| match i {
+                200..=259 => true,
+                300..=339 => true,
+                _ => false,
+            })
+            .collect();
+        let s = scale_segments(&ts, &est, &gt, &flagged).unwrap();
+        assert_eq!(
+            s,
+            ScaleSegments {
+                count: 4,
+                within_5_percent: 2,
+                flagged: 1,
+                unflagged_outside_5_percent: 1,
+            }
+        );
+        // Flagging the 10 % segment's majority forgives it; exactly half does not.
+        let mut f2 = flagged.clone();
+        f2[100..151].iter_mut().for_each(|f| *f = true);
+        let s2 = scale_segments(&ts, &est, &gt, &f2).unwrap();
+        assert_eq!((s2.flagged, s2.unflagged_outside_5_percent), (2, 0));
+        let mut f3 = flagged.clone();
+        f3[100..150].iter_mut().for_each(|f| *f = true);
+        let s3 = scale_segments(&ts, &est, &gt, &f3).unwrap();
+        assert_eq!((s3.flagged, s3.unflagged_outside_5_percent), (1, 1));
+        // The median error agrees with the same segments: 0, 10, 30, 3 -> 6.5.
+        let e = scale_error_percent(&ts, &est, &gt).unwrap();
+        assert!((e - 6.5).abs() < 1e-9, "{e}");
+        // Mismatched flags, or nothing usable.
+        assert!(scale_segments(&ts, &est, &gt, &flagged[..10]).is_none());
+        let still = vec![Isometry3::identity(); 50];
+        assert!(scale_segments(&ts[..50], &still, &still, &flagged[..50]).is_none());
+    }
+
+    #[test]
+    fn nees_is_one_for_errors_drawn_from_the_covariance() {
+        use rand::SeedableRng;
+        use rand_chacha::ChaCha8Rng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let n = 20_000;
+        let a = Matrix3::new(0.02, 0.0, 0.0, 0.01, 0.05, 0.0, -0.02, 0.01, 0.01);
+        let cov = a * a.transpose();
+        let gt: Vec<Isometry3<f64>> = (0..n)
+            .map(|i| Isometry3::translation(i as f64 * 0.01, 1.0, -2.0))
+            .collect();
+        let est: Vec<Isometry3<f64>> = gt
+            .iter()
+            .map(|g| {
+                let z = Vector3::from_fn(|_, _| StandardNormal.sample(&mut rng));
+                Isometry3::from_parts(Translation3::from(g.translation.vector + a * z), g.rotation)
+            })
+            .collect();
+        let covs = vec![cov; n];
+        let r = nees_position(&est, &covs, &gt).unwrap();
+        assert_eq!(r.frames, n);
+        assert!((r.mean - 1.0).abs() < 0.03, "{r:?}");
+        assert!((r.within_95 - 0.95).abs() < 0.01, "{r:?}");
+        // A covariance 9x too small in variance: NEES 9, few frames inside.
+        let small = vec![cov / 9.0; n];
+        let r = nees_position(&est, &small, &gt).unwrap();
+        assert!((r.mean - 9.0).abs() < 0.3, "{r:?}");
+        assert!(r.within_95 < 0.4, "{r:?}");
+        // 100x too large: useless, NEES 0.01.
+        let big = vec![cov * 100.0; n];
+        assert!((nees_position(&est, &big, &gt).unwrap().mean - 0.01).abs() < 1e-3);
+        // A singular covariance (the anchor pose) is left out.
+        let mut mixed = covs.clone();
+        mixed[0] = Matrix3::zeros();
+        assert_eq!(nees_position(&est, &mixed, &gt).unwrap().frames, n - 1);
+        let none = vec![Matrix3::zeros(); 3];
+        assert!(nees_position(&est[..3], &none, &gt[..3]).is_none());
+        assert!(nees_position(&est[..3], &covs[..2], &gt[..3]).is_none());
+        // A known value: e = (1, 2, 0), P = diag(1, 4, 9) -> 1 + 1 = 2.
+        let v = nees3(&Vector3::new(1.0, 2.0, 0.0), &Matrix3::from_diagonal(&Vector3::new(1.0, 4.0, 9.0)));
+        assert!((v.unwrap() - 2.0).abs() < 1e-12);
     }
 
     #[test]

@@ -54,11 +54,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Matrix3};
 use serde_json::{json, Value};
 
 use super::bundle::{BaConfig, BaJob, BaStats, BaWorker};
-use super::eval::{ate, ate_se3, path_length, rpe_rot_deg_per_m, scale_error_percent};
+use super::eval::{
+    ate, ate_se3, nees_position, path_length, rpe_rot_deg_per_m, scale_error_percent,
+    scale_segments, Nees, ScaleSegments,
+};
 use super::frontend::CameraFrontend;
 use super::metric_scale::MetricStats;
 use super::odometry::{Odometry, OdometryStats};
@@ -69,7 +72,8 @@ use crate::geometry::rig::Rig;
 #[path = "stages.rs"]
 mod stages;
 use stages::{
-    channels, Budgets, EstimationStage, PublishStage, SinkOutcome, SourceStage, TrackingStage,
+    channels, Budgets, EstimationStage, PublishStage, SinkOutcome, SourceStage, StageTimes,
+    TrackingStage,
 };
 
 /// How the pipeline treats time.
@@ -100,6 +104,8 @@ pub struct TimedPose {
     pub timestamp_ns: u64,
     pub t_world_rig: Isometry3<f64>,
     pub status: PoseStatus,
+    /// The published position covariance (m^2; zero for the ground truth).
+    pub cov_position: Matrix3<f64>,
 }
 
 /// Latency percentiles, milliseconds.
@@ -108,6 +114,41 @@ pub struct LatencyMs {
     pub p50: f64,
     pub p99: f64,
     pub max: f64,
+}
+
+/// Percentiles of each stage's time per frame set, over the same frame sets
+/// as the latency: the slowest camera's tracking and the estimation, wall
+/// time and the thread's CPU time (wall above CPU: waiting for a core).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageMs {
+    pub tracking: LatencyMs,
+    pub tracking_cpu: LatencyMs,
+    pub estimation: LatencyMs,
+    pub estimation_cpu: LatencyMs,
+}
+
+impl StageMs {
+    fn from_times(times: &[StageTimes]) -> Self {
+        let ms = |f: fn(&StageTimes) -> std::time::Duration| {
+            percentiles(times.iter().map(|t| f(t).as_secs_f64() * 1e3).collect())
+        };
+        Self {
+            tracking: ms(|t| t.track_wall),
+            tracking_cpu: ms(|t| t.track_cpu),
+            estimation: ms(|t| t.estimate_wall),
+            estimation_cpu: ms(|t| t.estimate_cpu),
+        }
+    }
+
+    pub fn to_json(&self) -> Value {
+        let p = |l: &LatencyMs| json!({"p50": l.p50, "p99": l.p99, "max": l.max});
+        json!({
+            "tracking": p(&self.tracking),
+            "tracking_cpu": p(&self.tracking_cpu),
+            "estimation": p(&self.estimation),
+            "estimation_cpu": p(&self.estimation_cpu),
+        })
+    }
 }
 
 /// Drop and budget counters of the stages.
@@ -153,6 +194,12 @@ pub struct ReplayReport {
     /// Frame sets read but not published.
     pub dropped: u64,
     pub latency_ms: LatencyMs,
+    /// Where the latency went, per stage (`StageMs`).
+    pub stage_ms: StageMs,
+    /// The per-segment scale check (`eval` module doc); None without ground truth.
+    pub scale_segments: Option<ScaleSegments>,
+    /// NEES of the published position covariance (`eval` module doc).
+    pub nees_position: Option<Nees>,
     pub counters: StageCounters,
     pub odometry: OdometryStats,
     /// Bundle-adjustment counters (None: disabled).
@@ -189,6 +236,9 @@ impl ReplayReport {
                 "p99": self.latency_ms.p99,
                 "max": self.latency_ms.max,
             },
+            "stage_ms": self.stage_ms.to_json(),
+            "scale_segments": self.scale_segments.map(|s| s.to_json()),
+            "nees_position": self.nees_position.map(|n| n.to_json()),
         })
     }
 
@@ -196,6 +246,7 @@ impl ReplayReport {
     /// (matched by sequence).
     pub fn evaluate(&mut self) {
         let (mut est, mut gt, mut ts) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut cov, mut flagged) = (Vec::new(), Vec::new());
         let mut j = 0;
         let first = super::eval::first_metric(self.estimated.iter().map(|e| e.status));
         for e in &self.estimated[first..] {
@@ -206,6 +257,11 @@ impl ReplayReport {
                 est.push(e.t_world_rig);
                 gt.push(self.ground_truth[j].t_world_rig);
                 ts.push(e.timestamp_ns);
+                cov.push(e.cov_position);
+                flagged.push(
+                    e.status.contains(PoseStatus::SCALE_UNOBSERVED)
+                        || e.status.contains(PoseStatus::DEGRADED),
+                );
             }
         }
         if gt.len() < 3 {
@@ -223,6 +279,8 @@ impl ReplayReport {
             .map(|rmse| 100.0 * rmse / len);
         self.scale_error_percent = scale_error_percent(&ts, &est, &gt);
         self.rpe_rot_deg_per_m = rpe_rot_deg_per_m(&est, &gt, 1.0);
+        self.scale_segments = scale_segments(&ts, &est, &gt, &flagged);
+        self.nees_position = nees_position(&est, &cov, &gt);
     }
 }
 
@@ -638,6 +696,7 @@ impl Pipeline {
             resets: self.odometry.reset_counter(),
             dropped: frames.saturating_sub(outcome.published),
             flagged_frames: outcome.flagged,
+            stage_ms: StageMs::from_times(&outcome.stage_times),
             latency_ms: percentiles(outcome.latencies_ms),
             counters: self.counters.snapshot(),
             odometry: self.odometry.stats(),

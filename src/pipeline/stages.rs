@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender, TryRecvError, TrySendError};
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Matrix3};
 
 use super::{Counters, Late, PoseHook, TimedPose};
 use crate::pipeline::frontend::{CameraFeatures, CameraFrontend};
@@ -50,6 +50,8 @@ pub(super) enum ToEstimator {
         features: CameraFeatures,
         /// Time the worker spent on the image.
         busy: Duration,
+        /// CPU time of the worker's thread on it.
+        cpu: Duration,
     },
 }
 
@@ -59,6 +61,35 @@ pub(super) struct ToSink {
     ingest: Instant,
     /// Slowest camera's tracking plus the estimation, for offline latency.
     busy: Duration,
+    /// Per-stage times of this frame set ([`StageTimes`]).
+    times: StageTimes,
+}
+
+/// Where a frame set's time went: wall and thread CPU time of its slowest
+/// camera's tracking and of its estimation. Wall time above CPU time is
+/// time the thread waited for a core (preemption on a shared machine), not
+/// work.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct StageTimes {
+    pub track_wall: Duration,
+    pub track_cpu: Duration,
+    pub estimate_wall: Duration,
+    pub estimate_cpu: Duration,
+}
+
+/// CPU time of the calling thread (`CLOCK_THREAD_CPUTIME_ID`); zero if the
+/// clock is unavailable.
+pub(super) fn thread_cpu_time() -> Duration {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return Duration::ZERO;
+    }
+    Duration::new(ts.tv_sec.max(0) as u64, ts.tv_nsec.clamp(0, 999_999_999) as u32)
 }
 
 /// The queues of one run (`runner` module doc, "Queues and drops"),
@@ -231,6 +262,7 @@ impl<'a> SourceStage<'a> {
                     timestamp_ns: fs.timestamp_ns,
                     t_world_rig: g0.inverse() * g,
                     status: PoseStatus::OK,
+                    cov_position: Matrix3::zeros(),
                 });
             }
         }
@@ -305,11 +337,13 @@ impl TrackingStage<'_> {
         let k = self.k;
         while let Ok(job) = rx.recv() {
             let started = Instant::now();
+            let cpu0 = thread_cpu_time();
             let mut features = pool
                 .try_recv()
                 .unwrap_or_else(|_| CameraFeatures::with_capacity(k, self.max_features));
             self.frontend.process(job.image.view(), &mut features);
             let busy = started.elapsed();
+            let cpu = thread_cpu_time().saturating_sub(cpu0);
             if busy > self.budget {
                 self.counters.over_tracking.fetch_add(1, Ordering::Relaxed);
                 self.counters
@@ -320,6 +354,7 @@ impl TrackingStage<'_> {
                 slot: job.slot,
                 features,
                 busy,
+                cpu,
             };
             if tx.send(msg).is_err() {
                 break;
@@ -337,6 +372,8 @@ struct Pending {
     /// Some camera reported this frame set (realtime may displace all).
     tracked: bool,
     max_track: Duration,
+    /// CPU time of the slowest camera's tracking.
+    max_track_cpu: Duration,
     cams: Vec<CameraFeatures>,
 }
 
@@ -492,6 +529,7 @@ impl<'a> EstimationStage<'a> {
                         ingest,
                         tracked: false,
                         max_track: Duration::ZERO,
+                        max_track_cpu: Duration::ZERO,
                         cams: (0..n_cams)
                             .map(|k| CameraFeatures::with_capacity(k, 0))
                             .collect(),
@@ -502,19 +540,24 @@ impl<'a> EstimationStage<'a> {
                     p.ingest = ingest;
                     p.tracked = false;
                     p.max_track = Duration::ZERO;
+                    p.max_track_cpu = Duration::ZERO;
                     self.pending.push_back(p);
                 }
                 ToEstimator::Tracked {
                     slot,
                     mut features,
                     busy,
+                    cpu,
                 } => {
                     let k = features.camera.min(self.n_cams - 1);
                     self.last_slot[k] = Some(slot);
                     if let Some(p) = self.pending.iter_mut().rev().find(|p| p.slot == slot) {
                         std::mem::swap(&mut p.cams[k], &mut features);
                         p.tracked = true;
-                        p.max_track = p.max_track.max(busy);
+                        if busy >= p.max_track {
+                            p.max_track = busy;
+                            p.max_track_cpu = cpu;
+                        }
                     }
                     if features.features.capacity() > 0 {
                         let _ = pool_tx[k].try_send(features);
@@ -527,8 +570,10 @@ impl<'a> EstimationStage<'a> {
     /// The pose of one complete frame set.
     fn estimate(&mut self, p: &Pending) -> ToSink {
         let t0 = Instant::now();
+        let cpu0 = thread_cpu_time();
         let pose = self.odometry.process(p.sequence, p.timestamp_ns, &p.cams);
         let busy = t0.elapsed();
+        let cpu = thread_cpu_time().saturating_sub(cpu0);
         if busy > self.budgets.estimation {
             self.counters
                 .over_estimation
@@ -540,6 +585,12 @@ impl<'a> EstimationStage<'a> {
             pose,
             ingest: p.ingest,
             busy: p.max_track + busy,
+            times: StageTimes {
+                track_wall: p.max_track,
+                track_cpu: p.max_track_cpu,
+                estimate_wall: busy,
+                estimate_cpu: cpu,
+            },
         }
     }
 
@@ -566,10 +617,20 @@ impl<'a> EstimationStage<'a> {
     }
 }
 
+/// The position block (3x3, metres squared) of a pose's covariance, from
+/// its row-major upper triangle.
+fn position_covariance(tri: &[f64; 21]) -> Matrix3<f64> {
+    Matrix3::new(
+        tri[0], tri[1], tri[2], tri[1], tri[6], tri[7], tri[2], tri[7], tri[11],
+    )
+}
+
 /// What the publish stage hands back.
 pub(super) struct SinkOutcome {
     pub published: u64,
     pub latencies_ms: Vec<f64>,
+    /// Per-stage times of the same frame sets as `latencies_ms`.
+    pub stage_times: Vec<StageTimes>,
     pub estimated: Vec<TimedPose>,
     /// The first sink error: sink index and error.
     pub error: Option<(usize, SinkError)>,
@@ -615,6 +676,7 @@ impl<'a> PublishStage<'a> {
             out: SinkOutcome {
                 published: 0,
                 latencies_ms: Vec::with_capacity(4096),
+                stage_times: Vec::with_capacity(4096),
                 estimated: Vec::with_capacity(if record { 4096 } else { 0 }),
                 error: None,
                 resets: 0,
@@ -679,7 +741,7 @@ impl<'a> PublishStage<'a> {
         } else {
             (m.busy + (done - t0)).as_secs_f64() * 1e3
         };
-        self.record_latency(latency_ms);
+        self.record_latency(latency_ms, m.times);
         if let Some(h) = self.pose_hook.as_deref_mut() {
             h(&m.pose, latency_ms);
         }
@@ -697,17 +759,21 @@ impl<'a> PublishStage<'a> {
                 timestamp_ns: m.pose.timestamp_ns,
                 t_world_rig: m.pose.t_world_rig,
                 status: m.pose.status,
+                cov_position: position_covariance(&m.pose.covariance),
             });
         }
         true
     }
 
-    fn record_latency(&mut self, latency_ms: f64) {
-        let v = &mut self.out.latencies_ms;
-        if v.len() < MAX_LATENCY_SAMPLES {
-            v.push(latency_ms);
+    fn record_latency(&mut self, latency_ms: f64, times: StageTimes) {
+        let out = &mut self.out;
+        if out.latencies_ms.len() < MAX_LATENCY_SAMPLES {
+            out.latencies_ms.push(latency_ms);
+            out.stage_times.push(times);
         } else {
-            v[self.ring % MAX_LATENCY_SAMPLES] = latency_ms;
+            let i = self.ring % MAX_LATENCY_SAMPLES;
+            out.latencies_ms[i] = latency_ms;
+            out.stage_times[i] = times;
             self.ring += 1;
         }
     }

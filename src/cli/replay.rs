@@ -347,5 +347,35 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
         "flagged frame sets (scale unobserved or degraded): {} of {}\n",
         r.flagged_frames, r.published
     ));
+    let st = &r.stage_ms;
+    s.push_str(&format!(
+        "stages per frame set, p50 / p99 ms (wall, CPU): read {:.1} / {:.1}; \
+         tracking {:.1} / {:.1}, {:.1} / {:.1}; estimation {:.1} / {:.1}, {:.1} / {:.1}\n",
+        st.read.p50,
+        st.read.p99,
+        st.tracking.p50,
+        st.tracking.p99,
+        st.tracking_cpu.p50,
+        st.tracking_cpu.p99,
+        st.estimation.p50,
+        st.estimation.p99,
+        st.estimation_cpu.p50,
+        st.estimation_cpu.p99
+    ));
+    if let Some(g) = &r.scale_segments {
+        s.push_str(&format!(
+            "10-s segments: {} of {} with the scale within 5 %, {} flagged, {} unflagged outside 5 %\n",
+            g.within_5_percent, g.count, g.flagged, g.unflagged_outside_5_percent
+        ));
+    }
+    if let Some(n) = &r.nees_position {
+        s.push_str(&format!(
+            "position NEES (published covariance vs true error, no alignment): mean {:.2}, \
+             {:.1} % of {} frame sets inside the 95 % bound\n",
+            n.mean,
+            100.0 * n.within_95,
+            n.frames
+        ));
+    }
     s
 }

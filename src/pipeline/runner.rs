@@ -121,6 +121,8 @@ pub struct LatencyMs {
 /// time and the thread's CPU time (wall above CPU: waiting for a core).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageMs {
+    /// Reading the frame set from the source (not part of the latency).
+    pub read: LatencyMs,
     pub tracking: LatencyMs,
     pub tracking_cpu: LatencyMs,
     pub estimation: LatencyMs,
@@ -133,6 +135,7 @@ impl StageMs {
             percentiles(times.iter().map(|t| f(t).as_secs_f64() * 1e3).collect())
         };
         Self {
+            read: ms(|t| t.read),
             tracking: ms(|t| t.track_wall),
             tracking_cpu: ms(|t| t.track_cpu),
             estimation: ms(|t| t.estimate_wall),
@@ -143,6 +146,7 @@ impl StageMs {
     pub fn to_json(&self) -> Value {
         let p = |l: &LatencyMs| json!({"p50": l.p50, "p99": l.p99, "max": l.max});
         json!({
+            "read": p(&self.read),
             "tracking": p(&self.tracking),
             "tracking_cpu": p(&self.tracking_cpu),
             "estimation": p(&self.estimation),
@@ -605,6 +609,9 @@ impl Pipeline {
             if let Some((mut worker, jobs, results)) = ba_worker {
                 scope.spawn(move || {
                     on_start(Stage::BundleAdjustment);
+                    if realtime {
+                        lower_priority(BA_NICE_INCREMENT);
+                    }
                     worker.run(&jobs, &results);
                 });
             }
@@ -732,6 +739,32 @@ fn connect_ba(
     let (res_tx, res_rx) = bounded::<BaJob>(1);
     window.connect(job_tx, res_rx, !realtime);
     Some((BaWorker::new(cfg, rig), job_rx, res_tx))
+}
+
+/// Nice increment of the bundle-adjustment thread in realtime mode. The
+/// solver never blocks the estimation there (`bundle` module doc) and
+/// each solve takes 100-250 ms of CPU: at the same priority it holds a core
+/// the tracking workers wait for (on 2 cores, three trackers and the solver
+/// share them), which is where the latency's tail came from. Niced, the
+/// scheduler lets a waking tracker preempt it; it still gets the idle time.
+/// A SCHED_FIFO priority from `[threads]` is not affected (nice applies to
+/// normal scheduling only).
+pub const BA_NICE_INCREMENT: i32 = 10;
+
+/// Raises the calling thread's nice value by `increment` (at most 19).
+/// Best effort: a failure leaves the thread as it was.
+fn lower_priority(increment: i32) {
+    // SAFETY: gettid has no preconditions; getpriority/setpriority on the
+    // calling thread's id only change this thread's nice value.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        *libc::__errno_location() = 0;
+        let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if current == -1 && *libc::__errno_location() != 0 {
+            return;
+        }
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, (current + increment).min(19));
+    }
 }
 
 /// p50, p99 and max of samples (nearest-rank).
@@ -919,6 +952,20 @@ mod tests {
         );
         // Image buffers went back to the source.
         assert!(src.recycled() > 60, "{}", src.recycled());
+        // Every frame set's stages were timed: tracking does work on the
+        // sky's texture, its CPU time is at most its wall time.
+        let st = report.stage_ms;
+        assert!(st.tracking_cpu.p50 > 0.0, "{st:?}");
+        assert!(st.estimation_cpu.p50 > 0.0, "{st:?}");
+        assert!(st.tracking_cpu.max <= st.tracking.max + 0.5, "{st:?}");
+        assert!(st.read.max > 0.0, "{st:?}");
+        // The published covariance is recorded per pose, positive
+        // semi-definite (a pure rotation keeps the position's).
+        assert!(report
+            .estimated
+            .iter()
+            .all(|e| e.cov_position.symmetric_eigenvalues().min() >= -1e-12));
+        assert!(report.to_json()["stage_ms"]["tracking_cpu"]["p99"].is_number());
     }
 
     #[test]

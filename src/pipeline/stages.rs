@@ -44,6 +44,8 @@ pub(super) enum ToEstimator {
         sequence: u64,
         timestamp_ns: u64,
         ingest: Instant,
+        /// Time the source took to read the frame set.
+        read: Duration,
     },
     Tracked {
         slot: u64,
@@ -71,6 +73,8 @@ pub(super) struct ToSink {
 /// work.
 #[derive(Debug, Clone, Copy, Default)]
 pub(super) struct StageTimes {
+    /// Reading the frame set from the source (driver thread; not in the latency).
+    pub read: Duration,
     pub track_wall: Duration,
     pub track_cpu: Duration,
     pub estimate_wall: Duration,
@@ -198,6 +202,10 @@ pub(super) struct SourceStage<'a> {
     slot: u64,
     /// Timestamp and wall time of the first frame set (pacing).
     first: Option<(u64, Instant)>,
+    /// Paced: when the last frame set was due, and the interval before it.
+    last_due: Option<(Instant, Duration)>,
+    /// Images handed to the tracking workers and not yet back.
+    out_images: usize,
     /// Ground truth of the first frame set.
     gt0: Option<Isometry3<f64>>,
     /// Frame sets read.
@@ -223,6 +231,8 @@ impl<'a> SourceStage<'a> {
             counters,
             slot: 0,
             first: None,
+            last_due: None,
+            out_images: 0,
             gt0: None,
             frames: 0,
             ground_truth: Vec::new(),
@@ -236,7 +246,25 @@ impl<'a> SourceStage<'a> {
     pub fn step<S: FrameSource>(&mut self, source: &mut S, ch: &DriverEnds) -> bool {
         while let Ok((k, img)) = ch.recycle_rx.try_recv() {
             source.recycle(k, img);
+            self.out_images = self.out_images.saturating_sub(1);
         }
+        // Paced: reading the next frame set (a bag's decompression and
+        // decoding) would compete for the cores with the tracking of the one
+        // just handed out, which is on the latency's critical path. Wait
+        // until its images are back or half an interval has passed.
+        if let Some((due, interval)) = self.last_due {
+            let deadline = due + interval / 2;
+            while self.out_images > 0 {
+                match ch.recycle_rx.recv_deadline(deadline) {
+                    Ok((k, img)) => {
+                        source.recycle(k, img);
+                        self.out_images -= 1;
+                    }
+                    Err(_) => break,
+                }
+            }
+        }
+        let read_started = Instant::now();
         let fs = match source.next_frame_set() {
             None => return false,
             Some(Err(e)) => {
@@ -245,10 +273,15 @@ impl<'a> SourceStage<'a> {
             }
             Some(Ok(fs)) => fs,
         };
+        let read = read_started.elapsed();
         self.frames += 1;
         if self.pace {
             let (ts0, t0) = *self.first.get_or_insert((fs.timestamp_ns, Instant::now()));
             let due = t0 + Duration::from_nanos(fs.timestamp_ns.saturating_sub(ts0));
+            let interval = self
+                .last_due
+                .map_or(Duration::ZERO, |(prev, _)| due.saturating_duration_since(prev));
+            self.last_due = Some((due, interval));
             let now = Instant::now();
             if due > now {
                 std::thread::sleep(due - now);
@@ -271,11 +304,13 @@ impl<'a> SourceStage<'a> {
             sequence: fs.sequence,
             timestamp_ns: fs.timestamp_ns,
             ingest: Instant::now(),
+            read,
         };
         if ch.est_tx.send(announce).is_err() {
             return false;
         }
         let mut images = fs.images.into_iter();
+        self.out_images = 0;
         for (k, (tx, rx)) in ch.job_tx.iter().zip(&ch.job_rx).enumerate() {
             let image = images.next().unwrap_or_else(|| GrayImage::new(0, 0));
             let job = CamJob {
@@ -286,10 +321,11 @@ impl<'a> SourceStage<'a> {
                 if tx.send(job).is_err() {
                     break;
                 }
+                self.out_images += 1;
                 continue;
             }
             match tx.try_send(job) {
-                Ok(()) => {}
+                Ok(()) => self.out_images += 1,
                 Err(TrySendError::Full(job)) => {
                     // Displace the waiting (oldest) image.
                     if let Ok(old) = rx.try_recv() {
@@ -299,11 +335,14 @@ impl<'a> SourceStage<'a> {
                         self.counters.warn_late(Late::Tracking, None, self.budget);
                         source.recycle(k, old.image);
                     }
-                    if let Err(e) = tx.try_send(job) {
+                    match tx.try_send(job) {
+                        Ok(()) => self.out_images += 1,
+                        Err(e) => {
                         self.counters
                             .dropped_tracking
                             .fetch_add(1, Ordering::Relaxed);
-                        source.recycle(k, e.into_inner().image);
+                            source.recycle(k, e.into_inner().image);
+                        }
                     }
                 }
                 Err(TrySendError::Disconnected(_)) => {}
@@ -371,6 +410,7 @@ struct Pending {
     ingest: Instant,
     /// Some camera reported this frame set (realtime may displace all).
     tracked: bool,
+    read: Duration,
     max_track: Duration,
     /// CPU time of the slowest camera's tracking.
     max_track_cpu: Duration,
@@ -520,6 +560,7 @@ impl<'a> EstimationStage<'a> {
                     sequence,
                     timestamp_ns,
                     ingest,
+                    read,
                 } => {
                     let n_cams = self.n_cams;
                     let mut p = self.free.pop().unwrap_or_else(|| Pending {
@@ -528,6 +569,7 @@ impl<'a> EstimationStage<'a> {
                         timestamp_ns,
                         ingest,
                         tracked: false,
+                        read,
                         max_track: Duration::ZERO,
                         max_track_cpu: Duration::ZERO,
                         cams: (0..n_cams)
@@ -539,6 +581,7 @@ impl<'a> EstimationStage<'a> {
                     p.timestamp_ns = timestamp_ns;
                     p.ingest = ingest;
                     p.tracked = false;
+                    p.read = read;
                     p.max_track = Duration::ZERO;
                     p.max_track_cpu = Duration::ZERO;
                     self.pending.push_back(p);
@@ -586,6 +629,7 @@ impl<'a> EstimationStage<'a> {
             ingest: p.ingest,
             busy: p.max_track + busy,
             times: StageTimes {
+                read: p.read,
                 track_wall: p.max_track,
                 track_cpu: p.max_track_cpu,
                 estimate_wall: busy,

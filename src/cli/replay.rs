@@ -371,10 +371,12 @@ pub fn summary(r: &ReplayReport, realtime: bool) -> String {
     if let Some(n) = &r.nees_position {
         s.push_str(&format!(
             "position NEES (published covariance vs true error, no alignment): mean {:.2}, \
-             {:.1} % of {} frame sets inside the 95 % bound\n",
+             {:.1} % of {} frame sets inside the 95 % bound; mean {:.2} over the {} unflagged\n",
             n.mean,
             100.0 * n.within_95,
-            n.frames
+            n.frames,
+            n.unflagged_mean,
+            n.unflagged_frames
         ));
     }
     s

@@ -361,6 +361,11 @@ pub struct Nees {
     pub within_95: f64,
     /// Frames used.
     pub frames: usize,
+    /// The mean over the frames published without the scale-unobserved or
+    /// the degraded bit alone (those the pose claims to be right), and their
+    /// count; the mean is 0 without such frames.
+    pub unflagged_mean: f64,
+    pub unflagged_frames: usize,
 }
 
 impl Nees {
@@ -369,6 +374,8 @@ impl Nees {
             "mean": self.mean,
             "within_95_percent": self.within_95,
             "frames": self.frames,
+            "unflagged_mean": self.unflagged_mean,
+            "unflagged_frames": self.unflagged_frames,
         })
     }
 }
@@ -384,28 +391,45 @@ pub fn nees3(error: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<f64> {
 
 /// The position NEES of `est` (with its published position covariances
 /// `cov`) against `gt`, both in the world frame of the first frame set, no
-/// alignment (module doc). `None` when no frame has a usable covariance.
+/// alignment (module doc); `flagged[i]`: frame `i` carried the
+/// scale-unobserved or the degraded bit (empty: none did). `None` when no
+/// frame has a usable covariance or the lengths differ.
 pub fn nees_position(
     est: &[Isometry3<f64>],
     cov: &[Matrix3<f64>],
     gt: &[Isometry3<f64>],
+    flagged: &[bool],
 ) -> Option<Nees> {
     if est.len() != gt.len() || cov.len() != gt.len() {
         return None;
     }
+    if !flagged.is_empty() && flagged.len() != gt.len() {
+        return None;
+    }
     let (mut sum, mut inside, mut frames) = (0.0, 0usize, 0usize);
-    for ((e, p), g) in est.iter().zip(cov).zip(gt) {
+    let (mut sum_u, mut frames_u) = (0.0, 0usize);
+    for (i, ((e, p), g)) in est.iter().zip(cov).zip(gt).enumerate() {
         let err = e.translation.vector - g.translation.vector;
         if let Some(v) = nees3(&err, p) {
             sum += v / 3.0;
             inside += usize::from(v <= CHI2_3_95);
             frames += 1;
+            if !flagged.get(i).copied().unwrap_or(false) {
+                sum_u += v / 3.0;
+                frames_u += 1;
+            }
         }
     }
     (frames > 0).then(|| Nees {
         mean: sum / frames as f64,
         within_95: inside as f64 / frames as f64,
         frames,
+        unflagged_mean: if frames_u > 0 {
+            sum_u / frames_u as f64
+        } else {
+            0.0
+        },
+        unflagged_frames: frames_u,
     })
 }
 
@@ -825,25 +849,39 @@ mod tests {
             })
             .collect();
         let covs = vec![cov; n];
-        let r = nees_position(&est, &covs, &gt).unwrap();
+        let r = nees_position(&est, &covs, &gt, &[]).unwrap();
         assert_eq!(r.frames, n);
         assert!((r.mean - 1.0).abs() < 0.03, "{r:?}");
         assert!((r.within_95 - 0.95).abs() < 0.01, "{r:?}");
+        assert_eq!((r.unflagged_frames, r.unflagged_mean), (n, r.mean));
+        // The unflagged figure leaves the flagged frames out: flag the
+        // second half and make its error 10x, the unflagged mean stays 1.
+        let mut est2 = est.clone();
+        for (e, g) in est2[n / 2..].iter_mut().zip(&gt[n / 2..]) {
+            let d = e.translation.vector - g.translation.vector;
+            e.translation.vector = g.translation.vector + 10.0 * d;
+        }
+        let flags: Vec<bool> = (0..n).map(|i| i >= n / 2).collect();
+        let r2 = nees_position(&est2, &covs, &gt, &flags).unwrap();
+        assert_eq!(r2.unflagged_frames, n / 2);
+        assert!((r2.unflagged_mean - 1.0).abs() < 0.05, "{r2:?}");
+        assert!(r2.mean > 40.0, "{r2:?}");
+        assert!(nees_position(&est, &covs, &gt, &flags[..5]).is_none());
         // A covariance 9x too small in variance: NEES 9, few frames inside.
         let small = vec![cov / 9.0; n];
-        let r = nees_position(&est, &small, &gt).unwrap();
+        let r = nees_position(&est, &small, &gt, &[]).unwrap();
         assert!((r.mean - 9.0).abs() < 0.3, "{r:?}");
         assert!(r.within_95 < 0.4, "{r:?}");
         // 100x too large: useless, NEES 0.01.
         let big = vec![cov * 100.0; n];
-        assert!((nees_position(&est, &big, &gt).unwrap().mean - 0.01).abs() < 1e-3);
+        assert!((nees_position(&est, &big, &gt, &[]).unwrap().mean - 0.01).abs() < 1e-3);
         // A singular covariance (the anchor pose) is left out.
         let mut mixed = covs.clone();
         mixed[0] = Matrix3::zeros();
-        assert_eq!(nees_position(&est, &mixed, &gt).unwrap().frames, n - 1);
+        assert_eq!(nees_position(&est, &mixed, &gt, &[]).unwrap().frames, n - 1);
         let none = vec![Matrix3::zeros(); 3];
-        assert!(nees_position(&est[..3], &none, &gt[..3]).is_none());
-        assert!(nees_position(&est[..3], &covs[..2], &gt[..3]).is_none());
+        assert!(nees_position(&est[..3], &none, &gt[..3], &[]).is_none());
+        assert!(nees_position(&est[..3], &covs[..2], &gt[..3], &[]).is_none());
         // A known value: e = (1, 2, 0), P = diag(1, 4, 9) -> 1 + 1 = 2.
         let v = nees3(&Vector3::new(1.0, 2.0, 0.0), &Matrix3::from_diagonal(&Vector3::new(1.0, 4.0, 9.0)));
         assert!((v.unwrap() - 2.0).abs() < 1e-12);

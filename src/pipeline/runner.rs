@@ -284,7 +284,7 @@ impl ReplayReport {
         self.scale_error_percent = scale_error_percent(&ts, &est, &gt);
         self.rpe_rot_deg_per_m = rpe_rot_deg_per_m(&est, &gt, 1.0);
         self.scale_segments = scale_segments(&ts, &est, &gt, &flagged);
-        self.nees_position = nees_position(&est, &cov, &gt);
+        self.nees_position = nees_position(&est, &cov, &gt, &flagged);
     }
 }
 

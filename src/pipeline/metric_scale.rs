@@ -50,10 +50,22 @@
 //!
 //! # Covariance in metres
 //! The odometry's position block is in units^2: `P_pp / u^2`, `P_p theta / u`;
-//! the scale adds `sigma_ln^2 d d^T` with `d = p_units / u` (the displacement
-//! the current scale error stretches).
+//! the scale adds `sigma_ln^2 d d^T` with `d` the displacement (metres)
+//! flown since the published map last changed (the current scale error
+//! stretches it), plus the frozen part of the displacements flown before.
+//!
+//! A position is the sum of the displacements flown under each published
+//! scale (*epochs*: a new one starts when the published scale is changed
+//! about the current position, or when the scale is lost with the units:
+//! `forget`, `bridge`). Changing the scale later does not correct what was
+//! flown under the old one: at an epoch's end its `sigma^2 D D^T` (the
+//! sigma then, which includes the gap between the old published scale and
+//! the filter's estimate) is frozen into the covariance for good. Without
+//! this the covariance shrank at every re-known scale while the error
+//! stayed: measured on the aggressive flight (a lost, then re-known scale)
+//! the unflagged frame sets' position NEES was 316 (1 is consistent).
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
 use super::covariance::{from_upper_triangle, upper_triangle};
@@ -165,6 +177,11 @@ pub struct MetricScale {
     last_p_units: Option<Vector3<f64>>,
     /// A window was rejected since the last fused one.
     inconsistent: bool,
+    /// Where the current epoch (module doc, "Covariance in metres") began,
+    /// units; `None`: at the next step.
+    epoch_start_units: Option<Vector3<f64>>,
+    /// Position covariance frozen from the ended epochs, m^2.
+    frozen_cov_m2: Matrix3<f64>,
     stats: MetricStats,
 }
 
@@ -182,6 +199,8 @@ impl MetricScale {
             jumps: 0,
             last_p_units: None,
             inconsistent: false,
+            epoch_start_units: Some(Vector3::zeros()),
+            frozen_cov_m2: Matrix3::zeros(),
             stats: MetricStats::default(),
         }
     }
@@ -223,6 +242,10 @@ impl MetricScale {
     /// The trajectory restarted in new units (the odometry began again at
     /// the initial baseline): everything known about the scale is void.
     pub fn forget(&mut self) {
+        if let Some(p) = self.last_p_units {
+            self.end_epoch(&p);
+        }
+        self.epoch_start_units = None;
         self.filter = None;
         self.fused_since_start = 0;
         self.rejected_in_row = 0;
@@ -244,6 +267,10 @@ impl MetricScale {
     ///
     /// [`min_windows`]: MetricScaleOptions::min_windows
     pub fn bridge(&mut self, sigma_rel: f64) {
+        if let Some(p) = self.last_p_units {
+            self.end_epoch(&p);
+            self.epoch_start_units = Some(p);
+        }
         if let Some((_, p)) = self.filter.as_mut() {
             *p += sigma_rel * sigma_rel;
         }
@@ -267,6 +294,9 @@ impl MetricScale {
             .last_p_units
             .map_or(0.0, |q| (p_units - q).norm() / self.u_pub);
         self.last_p_units = Some(*p_units);
+        if self.epoch_start_units.is_none() {
+            self.epoch_start_units = Some(*p_units);
+        }
         if let Some((_, p)) = self.filter.as_mut() {
             if flown_m.is_finite() {
                 *p += self.opts.drift_per_m * self.opts.drift_per_m * flown_m;
@@ -399,8 +429,23 @@ impl MetricScale {
 
     /// Changes the published scale to `u_new` about the current position.
     fn reanchor(&mut self, p_units: &Vector3<f64>, u_new: f64) {
+        self.end_epoch(p_units);
+        self.epoch_start_units = Some(*p_units);
         self.anchor_m += p_units * (1.0 / self.u_pub - 1.0 / u_new);
         self.u_pub = u_new;
+    }
+
+    /// Freezes the scale's share of the current epoch's displacement (module
+    /// doc, "Covariance in metres"), which ends at `p_units`.
+    fn end_epoch(&mut self, p_units: &Vector3<f64>) {
+        let Some(start) = self.epoch_start_units else {
+            return;
+        };
+        let d = (p_units - start) / self.u_pub;
+        let add = d * d.transpose() * self.sigma_rel().powi(2);
+        if add.iter().all(|v| v.is_finite()) {
+            self.frozen_cov_m2 += add;
+        }
     }
 
     /// Writes `pose` (in trajectory units, covariance in units^2) in metres,
@@ -422,8 +467,11 @@ impl MetricScale {
             }
         }
         let s2 = self.sigma_rel().powi(2);
+        let d_epoch = self
+            .epoch_start_units
+            .map_or(Vector3::zeros(), |start| (p_units - start) / self.u_pub);
         let mut block = cov.fixed_view_mut::<3, 3>(0, 0);
-        block += d * d.transpose() * s2;
+        block += d_epoch * d_epoch.transpose() * s2 + self.frozen_cov_m2;
         pose.covariance = upper_triangle(&cov);
         pose.reset_counter = pose.reset_counter.wrapping_add(self.jumps);
         if !self.metric {
@@ -595,6 +643,50 @@ mod tests {
         let mut q = pose_at(p);
         m.publish(&mut q);
         assert!(q.status.contains(PoseStatus::SCALE_UNOBSERVED));
+    }
+
+    #[test]
+    fn a_re_known_scale_keeps_the_uncertainty_of_the_path_flown_before() {
+        let mut m = MetricScale::new(MetricScaleOptions::default());
+        let origin = Vector3::zeros();
+        m.step(&origin);
+        for _ in 0..4 {
+            m.observe(&window(4.0, 0.02), &origin);
+        }
+        assert!(m.is_metric());
+        // 2 m flown (8 units) under the known scale, then the units are lost.
+        let at = Vector3::new(8.0, 0.0, 0.0);
+        m.step(&at);
+        let sigma_before = m.sigma_rel();
+        assert!(sigma_before > 0.005 && sigma_before < 0.05, "{sigma_before}");
+        let mut before = pose_at(at);
+        m.publish(&mut before);
+        let var_before = from_upper_triangle(&before.covariance)[(0, 0)];
+        m.forget();
+        // New units, known again from windows at 4.4, with no motion since.
+        m.step(&at);
+        for _ in 0..4 {
+            m.observe(&window(4.4, 0.02), &at);
+        }
+        assert!(m.is_metric());
+        m.step(&at);
+        let mut after = pose_at(at);
+        m.publish(&mut after);
+        let var_after = from_upper_triangle(&after.covariance)[(0, 0)];
+        // The 2 m flown before keep their sigma: the variance does not shrink.
+        let frozen = (sigma_before * 2.0).powi(2);
+        assert!(var_after >= 0.99 * frozen, "{var_after} < {frozen}");
+        assert!(var_after >= 0.9 * var_before, "{var_after} vs {var_before}");
+        // Motion under the new scale adds its own share on top: 1 m (4.4
+        // units) more along y.
+        let further = Vector3::new(8.0, 4.4, 0.0);
+        m.step(&further);
+        let mut next = pose_at(further);
+        m.publish(&mut next);
+        let c = from_upper_triangle(&next.covariance);
+        let s2 = m.sigma_rel().powi(2);
+        assert!((c[(1, 1)] - (1e-4 / 4.4f64.powi(2) + s2)).abs() < 1e-9, "{}", c[(1, 1)]);
+        assert!(c[(0, 0)] >= 0.99 * frozen);
     }
 
     #[test]

@@ -29,6 +29,16 @@
 //! stage's time per frame set is compared with its `[threads]` budget
 //! (`over_budget_*`).
 //!
+//! # Keeping work off the critical path (realtime)
+//! The latency's critical path is the slowest camera's tracking plus the
+//! estimation. Two other consumers of the cores are kept off it: the
+//! bundle-adjustment thread runs niced by [`BA_NICE_INCREMENT`] (a solve is
+//! 100-250 ms of CPU; at equal priority it held one of two cores while three
+//! trackers waited), and a paced source reads (decodes) the next frame set
+//! only once the trackers gave the last images back or half a frame
+//! interval passed. `stage_ms` in the report shows each stage's wall and CPU
+//! time per frame set; wall above CPU is waiting for a core.
+//!
 //! # Latency
 //! Offline: the processing latency of a frame set, excluding queueing: its
 //! slowest camera's tracking time plus its estimation and publishing time

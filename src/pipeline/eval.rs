@@ -883,7 +883,10 @@ mod tests {
         assert!(nees_position(&est[..3], &none, &gt[..3], &[]).is_none());
         assert!(nees_position(&est[..3], &covs[..2], &gt[..3], &[]).is_none());
         // A known value: e = (1, 2, 0), P = diag(1, 4, 9) -> 1 + 1 = 2.
-        let v = nees3(&Vector3::new(1.0, 2.0, 0.0), &Matrix3::from_diagonal(&Vector3::new(1.0, 4.0, 9.0)));
+        let v = nees3(
+            &Vector3::new(1.0, 2.0, 0.0),
+            &Matrix3::from_diagonal(&Vector3::new(1.0, 4.0, 9.0)),
+        );
         assert!((v.unwrap() - 2.0).abs() < 1e-12);
     }
 

@@ -651,14 +651,17 @@ mod tests {
         let origin = Vector3::zeros();
         m.step(&origin);
         for _ in 0..4 {
-            m.observe(&window(4.0, 0.02), &origin);
+            m.observe(&window(4.0, 0.01), &origin);
         }
         assert!(m.is_metric());
         // 2 m flown (8 units) under the known scale, then the units are lost.
         let at = Vector3::new(8.0, 0.0, 0.0);
         m.step(&at);
         let sigma_before = m.sigma_rel();
-        assert!(sigma_before > 0.005 && sigma_before < 0.05, "{sigma_before}");
+        assert!(
+            sigma_before > 0.005 && sigma_before < 0.05,
+            "{sigma_before}"
+        );
         let mut before = pose_at(at);
         m.publish(&mut before);
         let var_before = from_upper_triangle(&before.covariance)[(0, 0)];
@@ -666,7 +669,7 @@ mod tests {
         // New units, known again from windows at 4.4, with no motion since.
         m.step(&at);
         for _ in 0..4 {
-            m.observe(&window(4.4, 0.02), &at);
+            m.observe(&window(4.4, 0.01), &at);
         }
         assert!(m.is_metric());
         m.step(&at);
@@ -685,7 +688,11 @@ mod tests {
         m.publish(&mut next);
         let c = from_upper_triangle(&next.covariance);
         let s2 = m.sigma_rel().powi(2);
-        assert!((c[(1, 1)] - (1e-4 / 4.4f64.powi(2) + s2)).abs() < 1e-9, "{}", c[(1, 1)]);
+        assert!(
+            (c[(1, 1)] - (1e-4 / 4.4f64.powi(2) + s2)).abs() < 1e-9,
+            "{}",
+            c[(1, 1)]
+        );
         assert!(c[(0, 0)] >= 0.99 * frozen);
     }
 

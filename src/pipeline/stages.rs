@@ -93,7 +93,10 @@ pub(super) fn thread_cpu_time() -> Duration {
     if rc != 0 {
         return Duration::ZERO;
     }
-    Duration::new(ts.tv_sec.max(0) as u64, ts.tv_nsec.clamp(0, 999_999_999) as u32)
+    Duration::new(
+        ts.tv_sec.max(0) as u64,
+        ts.tv_nsec.clamp(0, 999_999_999) as u32,
+    )
 }
 
 /// The queues of one run (`runner` module doc, "Queues and drops"),
@@ -278,9 +281,9 @@ impl<'a> SourceStage<'a> {
         if self.pace {
             let (ts0, t0) = *self.first.get_or_insert((fs.timestamp_ns, Instant::now()));
             let due = t0 + Duration::from_nanos(fs.timestamp_ns.saturating_sub(ts0));
-            let interval = self
-                .last_due
-                .map_or(Duration::ZERO, |(prev, _)| due.saturating_duration_since(prev));
+            let interval = self.last_due.map_or(Duration::ZERO, |(prev, _)| {
+                due.saturating_duration_since(prev)
+            });
             self.last_due = Some((due, interval));
             let now = Instant::now();
             if due > now {
@@ -338,9 +341,9 @@ impl<'a> SourceStage<'a> {
                     match tx.try_send(job) {
                         Ok(()) => self.out_images += 1,
                         Err(e) => {
-                        self.counters
-                            .dropped_tracking
-                            .fetch_add(1, Ordering::Relaxed);
+                            self.counters
+                                .dropped_tracking
+                                .fetch_add(1, Ordering::Relaxed);
                             source.recycle(k, e.into_inner().image);
                         }
                     }

@@ -795,11 +795,7 @@ mod tests {
             _ => 1.03,
         });
         let flagged: Vec<bool> = (0..400)
-            .map(|i| match i {
-                200..=259 => true,
-                300..=339 => true,
-                _ => false,
-            })
+            .map(|i| matches!(i, 200..=259 | 300..=339))
             .collect();
         let s = scale_segments(&ts, &est, &gt, &flagged).unwrap();
         assert_eq!(

@@ -66,10 +66,13 @@ fn run_offline_reports_json_and_writes_tum() {
             "frame_sets_per_s",
             "frames",
             "latency_ms",
+            "nees_position",
             "path_length_m",
             "resets",
             "rpe_rot_deg_per_m",
-            "scale_error_percent"
+            "scale_error_percent",
+            "scale_segments",
+            "stage_ms"
         ]
     );
     // A pure rotation has no path: ATE percent is null, not NaN.

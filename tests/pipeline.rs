@@ -67,10 +67,13 @@ fn run_offline_reports_json_and_writes_tum() {
             "frames",
             "imu",
             "latency_ms",
+            "nees_position",
             "path_length_m",
             "resets",
             "rpe_rot_deg_per_m",
             "scale_error_percent",
+            "scale_segments",
+            "stage_ms",
             "track_survival"
         ]
     );

@@ -29,6 +29,16 @@
 //! stage's time per frame set is compared with its `[threads]` budget
 //! (`over_budget_*`).
 //!
+//! # Keeping work off the critical path (realtime)
+//! The latency's critical path is the slowest camera's tracking plus the
+//! estimation. Two other consumers of the cores are kept off it: the
+//! bundle-adjustment thread runs niced by [`BA_NICE_INCREMENT`] (a solve is
+//! 100-250 ms of CPU; at equal priority it held one of two cores while three
+//! trackers waited), and a paced source reads (decodes) the next frame set
+//! only once the trackers gave the last images back or half a frame
+//! interval passed. `stage_ms` in the report shows each stage's wall and CPU
+//! time per frame set; wall above CPU is waiting for a core.
+//!
 //! # Latency
 //! Offline: the processing latency of a frame set, excluding queueing: its
 //! slowest camera's tracking time plus its estimation and publishing time
@@ -54,11 +64,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Vector3};
 use serde_json::{json, Value};
 
 use super::bundle::{BaConfig, BaJob, BaStats, BaWorker};
-use super::eval::{ate, ate_se3, path_length, rpe_rot_deg_per_m, scale_error_percent};
+use super::eval::{
+    ate, ate_se3, nees_position, path_length, rpe_rot_deg_per_m, scale_error_percent,
+    scale_segments, Nees, ScaleSegments,
+};
 use super::frontend::CameraFrontend;
 use super::gyro::GyroIntegrator;
 use super::metric_scale::MetricStats;
@@ -71,7 +84,8 @@ use crate::rig_file::ImuMount;
 #[path = "stages.rs"]
 mod stages;
 use stages::{
-    channels, Budgets, EstimationStage, PublishStage, SinkOutcome, SourceStage, TrackingStage,
+    channels, Budgets, EstimationStage, PublishStage, SinkOutcome, SourceStage, StageTimes,
+    TrackingStage,
 };
 
 /// How the pipeline treats time.
@@ -102,6 +116,8 @@ pub struct TimedPose {
     pub timestamp_ns: u64,
     pub t_world_rig: Isometry3<f64>,
     pub status: PoseStatus,
+    /// The published position covariance (m^2; zero for the ground truth).
+    pub cov_position: Matrix3<f64>,
 }
 
 /// Latency percentiles, milliseconds.
@@ -110,6 +126,45 @@ pub struct LatencyMs {
     pub p50: f64,
     pub p99: f64,
     pub max: f64,
+}
+
+/// Percentiles of each stage's time per frame set, over the same frame sets
+/// as the latency: the slowest camera's tracking and the estimation, wall
+/// time and the thread's CPU time (wall above CPU: waiting for a core).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageMs {
+    /// Reading the frame set from the source (not part of the latency).
+    pub read: LatencyMs,
+    pub tracking: LatencyMs,
+    pub tracking_cpu: LatencyMs,
+    pub estimation: LatencyMs,
+    pub estimation_cpu: LatencyMs,
+}
+
+impl StageMs {
+    fn from_times(times: &[StageTimes]) -> Self {
+        let ms = |f: fn(&StageTimes) -> std::time::Duration| {
+            percentiles(times.iter().map(|t| f(t).as_secs_f64() * 1e3).collect())
+        };
+        Self {
+            read: ms(|t| t.read),
+            tracking: ms(|t| t.track_wall),
+            tracking_cpu: ms(|t| t.track_cpu),
+            estimation: ms(|t| t.estimate_wall),
+            estimation_cpu: ms(|t| t.estimate_cpu),
+        }
+    }
+
+    pub fn to_json(&self) -> Value {
+        let p = |l: &LatencyMs| json!({"p50": l.p50, "p99": l.p99, "max": l.max});
+        json!({
+            "read": p(&self.read),
+            "tracking": p(&self.tracking),
+            "tracking_cpu": p(&self.tracking_cpu),
+            "estimation": p(&self.estimation),
+            "estimation_cpu": p(&self.estimation_cpu),
+        })
+    }
 }
 
 /// Drop and budget counters of the stages.
@@ -155,6 +210,12 @@ pub struct ReplayReport {
     /// Frame sets read but not published.
     pub dropped: u64,
     pub latency_ms: LatencyMs,
+    /// Where the latency went, per stage (`StageMs`).
+    pub stage_ms: StageMs,
+    /// The per-segment scale check (`eval` module doc); None without ground truth.
+    pub scale_segments: Option<ScaleSegments>,
+    /// NEES of the published position covariance (`eval` module doc).
+    pub nees_position: Option<Nees>,
     pub counters: StageCounters,
     pub odometry: OdometryStats,
     /// Bundle-adjustment counters (None: disabled).
@@ -198,6 +259,9 @@ impl ReplayReport {
                 "p99": self.latency_ms.p99,
                 "max": self.latency_ms.max,
             },
+            "stage_ms": self.stage_ms.to_json(),
+            "scale_segments": self.scale_segments.map(|s| s.to_json()),
+            "nees_position": self.nees_position.map(|n| n.to_json()),
         })
     }
 
@@ -205,6 +269,7 @@ impl ReplayReport {
     /// (matched by sequence).
     pub fn evaluate(&mut self) {
         let (mut est, mut gt, mut ts) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut cov, mut flagged) = (Vec::new(), Vec::new());
         let mut j = 0;
         let first = super::eval::first_metric(self.estimated.iter().map(|e| e.status));
         for e in &self.estimated[first..] {
@@ -215,6 +280,11 @@ impl ReplayReport {
                 est.push(e.t_world_rig);
                 gt.push(self.ground_truth[j].t_world_rig);
                 ts.push(e.timestamp_ns);
+                cov.push(e.cov_position);
+                flagged.push(
+                    e.status.contains(PoseStatus::SCALE_UNOBSERVED)
+                        || e.status.contains(PoseStatus::DEGRADED),
+                );
             }
         }
         if gt.len() < 3 {
@@ -232,6 +302,8 @@ impl ReplayReport {
             .map(|rmse| 100.0 * rmse / len);
         self.scale_error_percent = scale_error_percent(&ts, &est, &gt);
         self.rpe_rot_deg_per_m = rpe_rot_deg_per_m(&est, &gt, 1.0);
+        self.scale_segments = scale_segments(&ts, &est, &gt, &flagged);
+        self.nees_position = nees_position(&est, &cov, &gt, &flagged);
     }
 }
 
@@ -591,6 +663,9 @@ impl Pipeline {
             if let Some((mut worker, jobs, results)) = ba_worker {
                 scope.spawn(move || {
                     on_start(Stage::BundleAdjustment);
+                    if realtime {
+                        lower_priority(BA_NICE_INCREMENT);
+                    }
                     worker.run(&jobs, &results);
                 });
             }
@@ -682,6 +757,7 @@ impl Pipeline {
             resets: self.odometry.reset_counter(),
             dropped: frames.saturating_sub(outcome.published),
             flagged_frames: outcome.flagged,
+            stage_ms: StageMs::from_times(&outcome.stage_times),
             latency_ms: percentiles(outcome.latencies_ms),
             counters: self.counters.snapshot(),
             odometry: self.odometry.stats(),
@@ -726,6 +802,32 @@ fn connect_ba(
     let (res_tx, res_rx) = bounded::<BaJob>(1);
     window.connect(job_tx, res_rx, !realtime);
     Some((BaWorker::new(cfg, rig), job_rx, res_tx))
+}
+
+/// Nice increment of the bundle-adjustment thread in realtime mode. The
+/// solver never blocks the estimation there (`bundle` module doc) and
+/// each solve takes 100-250 ms of CPU: at the same priority it holds a core
+/// the tracking workers wait for (on 2 cores, three trackers and the solver
+/// share them), which is where the latency's tail came from. Niced, the
+/// scheduler lets a waking tracker preempt it; it still gets the idle time.
+/// A SCHED_FIFO priority from `[threads]` is not affected (nice applies to
+/// normal scheduling only).
+pub const BA_NICE_INCREMENT: i32 = 10;
+
+/// Raises the calling thread's nice value by `increment` (at most 19).
+/// Best effort: a failure leaves the thread as it was.
+fn lower_priority(increment: i32) {
+    // SAFETY: gettid has no preconditions; getpriority/setpriority on the
+    // calling thread's id only change this thread's nice value.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        *libc::__errno_location() = 0;
+        let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if current == -1 && *libc::__errno_location() != 0 {
+            return;
+        }
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, (current + increment).min(19));
+    }
 }
 
 /// p50, p99 and max of samples (nearest-rank).
@@ -913,6 +1015,20 @@ mod tests {
         );
         // Image buffers went back to the source.
         assert!(src.recycled() > 60, "{}", src.recycled());
+        // Every frame set's stages were timed: tracking does work on the
+        // sky's texture, its CPU time is at most its wall time.
+        let st = report.stage_ms;
+        assert!(st.tracking_cpu.p50 > 0.0, "{st:?}");
+        assert!(st.estimation_cpu.p50 > 0.0, "{st:?}");
+        assert!(st.tracking_cpu.max <= st.tracking.max + 0.5, "{st:?}");
+        assert!(st.read.max > 0.0, "{st:?}");
+        // The published covariance is recorded per pose, positive
+        // semi-definite (a pure rotation keeps the position's).
+        assert!(report
+            .estimated
+            .iter()
+            .all(|e| e.cov_position.symmetric_eigenvalues().min() >= -1e-12));
+        assert!(report.to_json()["stage_ms"]["tracking_cpu"]["p99"].is_number());
     }
 
     #[test]

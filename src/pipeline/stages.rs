@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender, TryRecvError, TrySendError};
-use nalgebra::{Isometry3, Rotation3};
+use nalgebra::{Isometry3, Matrix3, Rotation3};
 
 use super::{Counters, Late, PoseHook, TimedPose};
 use crate::pipeline::frontend::{CameraFeatures, CameraFrontend};
@@ -51,12 +51,16 @@ pub(super) enum ToEstimator {
         /// The frame set's IMU samples (empty without an IMU or when it is
         /// not used), moved on to the estimation's own integration.
         imu: Vec<ImuSample>,
+        /// Time the source took to read the frame set.
+        read: Duration,
     },
     Tracked {
         slot: u64,
         features: CameraFeatures,
         /// Time the worker spent on the image.
         busy: Duration,
+        /// CPU time of the worker's thread on it.
+        cpu: Duration,
     },
 }
 
@@ -66,6 +70,40 @@ pub(super) struct ToSink {
     ingest: Instant,
     /// Slowest camera's tracking plus the estimation, for offline latency.
     busy: Duration,
+    /// Per-stage times of this frame set ([`StageTimes`]).
+    times: StageTimes,
+}
+
+/// Where a frame set's time went: wall and thread CPU time of its slowest
+/// camera's tracking and of its estimation. Wall time above CPU time is
+/// time the thread waited for a core (preemption on a shared machine), not
+/// work.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct StageTimes {
+    /// Reading the frame set from the source (driver thread; not in the latency).
+    pub read: Duration,
+    pub track_wall: Duration,
+    pub track_cpu: Duration,
+    pub estimate_wall: Duration,
+    pub estimate_cpu: Duration,
+}
+
+/// CPU time of the calling thread (`CLOCK_THREAD_CPUTIME_ID`); zero if the
+/// clock is unavailable.
+pub(super) fn thread_cpu_time() -> Duration {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return Duration::ZERO;
+    }
+    Duration::new(
+        ts.tv_sec.max(0) as u64,
+        ts.tv_nsec.clamp(0, 999_999_999) as u32,
+    )
 }
 
 /// The queues of one run (`runner` module doc, "Queues and drops"),
@@ -174,6 +212,10 @@ pub(super) struct SourceStage<'a> {
     slot: u64,
     /// Timestamp and wall time of the first frame set (pacing).
     first: Option<(u64, Instant)>,
+    /// Paced: when the last frame set was due, and the interval before it.
+    last_due: Option<(Instant, Duration)>,
+    /// Images handed to the tracking workers and not yet back.
+    out_images: usize,
     /// Ground truth of the first frame set.
     gt0: Option<Isometry3<f64>>,
     /// Frame sets read.
@@ -203,6 +245,8 @@ impl<'a> SourceStage<'a> {
             counters,
             slot: 0,
             first: None,
+            last_due: None,
+            out_images: 0,
             gt0: None,
             frames: 0,
             ground_truth: Vec::new(),
@@ -217,7 +261,25 @@ impl<'a> SourceStage<'a> {
     pub fn step<S: FrameSource>(&mut self, source: &mut S, ch: &DriverEnds) -> bool {
         while let Ok((k, img)) = ch.recycle_rx.try_recv() {
             source.recycle(k, img);
+            self.out_images = self.out_images.saturating_sub(1);
         }
+        // Paced: reading the next frame set (a bag's decompression and
+        // decoding) would compete for the cores with the tracking of the one
+        // just handed out, which is on the latency's critical path. Wait
+        // until its images are back or half an interval has passed.
+        if let Some((due, interval)) = self.last_due {
+            let deadline = due + interval / 2;
+            while self.out_images > 0 {
+                match ch.recycle_rx.recv_deadline(deadline) {
+                    Ok((k, img)) => {
+                        source.recycle(k, img);
+                        self.out_images -= 1;
+                    }
+                    Err(_) => break,
+                }
+            }
+        }
+        let read_started = Instant::now();
         let fs = match source.next_frame_set() {
             None => return false,
             Some(Err(e)) => {
@@ -226,10 +288,15 @@ impl<'a> SourceStage<'a> {
             }
             Some(Ok(fs)) => fs,
         };
+        let read = read_started.elapsed();
         self.frames += 1;
         if self.pace {
             let (ts0, t0) = *self.first.get_or_insert((fs.timestamp_ns, Instant::now()));
             let due = t0 + Duration::from_nanos(fs.timestamp_ns.saturating_sub(ts0));
+            let interval = self.last_due.map_or(Duration::ZERO, |(prev, _)| {
+                due.saturating_duration_since(prev)
+            });
+            self.last_due = Some((due, interval));
             let now = Instant::now();
             if due > now {
                 std::thread::sleep(due - now);
@@ -243,6 +310,7 @@ impl<'a> SourceStage<'a> {
                     timestamp_ns: fs.timestamp_ns,
                     t_world_rig: g0.inverse() * g,
                     status: PoseStatus::OK,
+                    cov_position: Matrix3::zeros(),
                 });
             }
         }
@@ -261,11 +329,13 @@ impl<'a> SourceStage<'a> {
             timestamp_ns: fs.timestamp_ns,
             ingest: Instant::now(),
             imu,
+            read,
         };
         if ch.est_tx.send(announce).is_err() {
             return false;
         }
         let mut images = fs.images.into_iter();
+        self.out_images = 0;
         for (k, (tx, rx)) in ch.job_tx.iter().zip(&ch.job_rx).enumerate() {
             let image = images.next().unwrap_or_else(|| GrayImage::new(0, 0));
             let job = CamJob {
@@ -277,10 +347,11 @@ impl<'a> SourceStage<'a> {
                 if tx.send(job).is_err() {
                     break;
                 }
+                self.out_images += 1;
                 continue;
             }
             match tx.try_send(job) {
-                Ok(()) => {}
+                Ok(()) => self.out_images += 1,
                 Err(TrySendError::Full(job)) => {
                     // Displace the waiting (oldest) image.
                     if let Ok(old) = rx.try_recv() {
@@ -290,11 +361,14 @@ impl<'a> SourceStage<'a> {
                         self.counters.warn_late(Late::Tracking, None, self.budget);
                         source.recycle(k, old.image);
                     }
-                    if let Err(e) = tx.try_send(job) {
-                        self.counters
-                            .dropped_tracking
-                            .fetch_add(1, Ordering::Relaxed);
-                        source.recycle(k, e.into_inner().image);
+                    match tx.try_send(job) {
+                        Ok(()) => self.out_images += 1,
+                        Err(e) => {
+                            self.counters
+                                .dropped_tracking
+                                .fetch_add(1, Ordering::Relaxed);
+                            source.recycle(k, e.into_inner().image);
+                        }
                     }
                 }
                 Err(TrySendError::Disconnected(_)) => {}
@@ -328,12 +402,14 @@ impl TrackingStage<'_> {
         let k = self.k;
         while let Ok(job) = rx.recv() {
             let started = Instant::now();
+            let cpu0 = thread_cpu_time();
             let mut features = pool
                 .try_recv()
                 .unwrap_or_else(|_| CameraFeatures::with_capacity(k, self.max_features));
             self.frontend
                 .process_with_gyro(job.image.view(), job.r_gyro, &mut features);
             let busy = started.elapsed();
+            let cpu = thread_cpu_time().saturating_sub(cpu0);
             if busy > self.budget {
                 self.counters.over_tracking.fetch_add(1, Ordering::Relaxed);
                 self.counters
@@ -344,6 +420,7 @@ impl TrackingStage<'_> {
                 slot: job.slot,
                 features,
                 busy,
+                cpu,
             };
             if tx.send(msg).is_err() {
                 break;
@@ -360,7 +437,10 @@ struct Pending {
     ingest: Instant,
     /// Some camera reported this frame set (realtime may displace all).
     tracked: bool,
+    read: Duration,
     max_track: Duration,
+    /// CPU time of the slowest camera's tracking.
+    max_track_cpu: Duration,
     cams: Vec<CameraFeatures>,
 }
 
@@ -508,6 +588,7 @@ impl<'a> EstimationStage<'a> {
                     timestamp_ns,
                     ingest,
                     imu,
+                    read,
                 } => {
                     // In order of the frame sets, also those that will be
                     // skipped (realtime): the integration needs every sample.
@@ -519,7 +600,9 @@ impl<'a> EstimationStage<'a> {
                         timestamp_ns,
                         ingest,
                         tracked: false,
+                        read,
                         max_track: Duration::ZERO,
+                        max_track_cpu: Duration::ZERO,
                         cams: (0..n_cams)
                             .map(|k| CameraFeatures::with_capacity(k, 0))
                             .collect(),
@@ -529,20 +612,26 @@ impl<'a> EstimationStage<'a> {
                     p.timestamp_ns = timestamp_ns;
                     p.ingest = ingest;
                     p.tracked = false;
+                    p.read = read;
                     p.max_track = Duration::ZERO;
+                    p.max_track_cpu = Duration::ZERO;
                     self.pending.push_back(p);
                 }
                 ToEstimator::Tracked {
                     slot,
                     mut features,
                     busy,
+                    cpu,
                 } => {
                     let k = features.camera.min(self.n_cams - 1);
                     self.last_slot[k] = Some(slot);
                     if let Some(p) = self.pending.iter_mut().rev().find(|p| p.slot == slot) {
                         std::mem::swap(&mut p.cams[k], &mut features);
                         p.tracked = true;
-                        p.max_track = p.max_track.max(busy);
+                        if busy >= p.max_track {
+                            p.max_track = busy;
+                            p.max_track_cpu = cpu;
+                        }
                     }
                     if features.features.capacity() > 0 {
                         let _ = pool_tx[k].try_send(features);
@@ -555,8 +644,10 @@ impl<'a> EstimationStage<'a> {
     /// The pose of one complete frame set.
     fn estimate(&mut self, p: &Pending) -> ToSink {
         let t0 = Instant::now();
+        let cpu0 = thread_cpu_time();
         let pose = self.odometry.process(p.sequence, p.timestamp_ns, &p.cams);
         let busy = t0.elapsed();
+        let cpu = thread_cpu_time().saturating_sub(cpu0);
         if busy > self.budgets.estimation {
             self.counters
                 .over_estimation
@@ -568,6 +659,13 @@ impl<'a> EstimationStage<'a> {
             pose,
             ingest: p.ingest,
             busy: p.max_track + busy,
+            times: StageTimes {
+                read: p.read,
+                track_wall: p.max_track,
+                track_cpu: p.max_track_cpu,
+                estimate_wall: busy,
+                estimate_cpu: cpu,
+            },
         }
     }
 
@@ -594,10 +692,20 @@ impl<'a> EstimationStage<'a> {
     }
 }
 
+/// The position block (3x3, metres squared) of a pose's covariance, from
+/// its row-major upper triangle.
+fn position_covariance(tri: &[f64; 21]) -> Matrix3<f64> {
+    Matrix3::new(
+        tri[0], tri[1], tri[2], tri[1], tri[6], tri[7], tri[2], tri[7], tri[11],
+    )
+}
+
 /// What the publish stage hands back.
 pub(super) struct SinkOutcome {
     pub published: u64,
     pub latencies_ms: Vec<f64>,
+    /// Per-stage times of the same frame sets as `latencies_ms`.
+    pub stage_times: Vec<StageTimes>,
     pub estimated: Vec<TimedPose>,
     /// The first sink error: sink index and error.
     pub error: Option<(usize, SinkError)>,
@@ -643,6 +751,7 @@ impl<'a> PublishStage<'a> {
             out: SinkOutcome {
                 published: 0,
                 latencies_ms: Vec::with_capacity(4096),
+                stage_times: Vec::with_capacity(4096),
                 estimated: Vec::with_capacity(if record { 4096 } else { 0 }),
                 error: None,
                 resets: 0,
@@ -707,7 +816,7 @@ impl<'a> PublishStage<'a> {
         } else {
             (m.busy + (done - t0)).as_secs_f64() * 1e3
         };
-        self.record_latency(latency_ms);
+        self.record_latency(latency_ms, m.times);
         if let Some(h) = self.pose_hook.as_deref_mut() {
             h(&m.pose, latency_ms);
         }
@@ -725,17 +834,21 @@ impl<'a> PublishStage<'a> {
                 timestamp_ns: m.pose.timestamp_ns,
                 t_world_rig: m.pose.t_world_rig,
                 status: m.pose.status,
+                cov_position: position_covariance(&m.pose.covariance),
             });
         }
         true
     }
 
-    fn record_latency(&mut self, latency_ms: f64) {
-        let v = &mut self.out.latencies_ms;
-        if v.len() < MAX_LATENCY_SAMPLES {
-            v.push(latency_ms);
+    fn record_latency(&mut self, latency_ms: f64, times: StageTimes) {
+        let out = &mut self.out;
+        if out.latencies_ms.len() < MAX_LATENCY_SAMPLES {
+            out.latencies_ms.push(latency_ms);
+            out.stage_times.push(times);
         } else {
-            v[self.ring % MAX_LATENCY_SAMPLES] = latency_ms;
+            let i = self.ring % MAX_LATENCY_SAMPLES;
+            out.latencies_ms[i] = latency_ms;
+            out.stage_times[i] = times;
             self.ring += 1;
         }
     }

@@ -11,6 +11,8 @@ import subprocess
 import sys
 
 FAILS = []
+# What hil-tests/guest.sh can run, by the names of its $IN/scenarios file.
+SCENARIOS = ("capture", "nominal", "lost", "gpio", "killed")
 LINES = []
 
 
@@ -274,7 +276,7 @@ def finite(v):
     return all(math.isfinite(x) for x in (v if isinstance(v, list) else [v]))
 
 
-def mavlink(out, gt):
+def mavlink(out, gt, runs):
     """What pymavlink received on the host from the guest's ttyS1, split
     into the two daemon runs by the feeders' windows (VPE `usec` is the
     guest's CLOCK_MONOTONIC: no TIMESYNC answer comes from the host)."""
@@ -296,7 +298,7 @@ def mavlink(out, gt):
     check(all(finite(m[k]) for m in vpe for k in keys), "no NaN or infinity in position, attitude or covariance")
     check(all(isinstance(m.get("covariance"), list) and len(m["covariance"]) == 21 for m in vpe),
           "covariance present (21 floats: the MAVLink 2 extension)")
-    for name in ("nominal", "lost"):
+    for name in runs:
         j = last_json(os.path.join(out, f"run-{name}.log"))
         fj = last_json(os.path.join(out, f"feed-{name}.log"))
         if not j or not fj:
@@ -434,22 +436,31 @@ def main():
     ap.add_argument("--bag", required=True)
     ap.add_argument("--gt", help="ground truth of the bag (TUM, bag time)")
     ap.add_argument("--elapsed", type=float, default=0)
+    ap.add_argument("--scenarios", default=" ".join(SCENARIOS),
+                    help="the scenarios the guest ran (guest.sh names; default: all)")
     args = ap.parse_args()
     out = os.path.join(args.share, "out")
+    ran = args.scenarios.split()
     console = open(args.console, errors="replace").read()
     m = re.search(r"HIL-GUEST-BOOTED uptime=([0-9.]+)", console)
     say(f"guest booted to /init at {m.group(1) if m else '?'} s of guest uptime")
-    capture(out, args)
+    say(f"scenarios: {' '.join(ran)}")
+    if "capture" in ran:
+        capture(out, args)
     gt = read_tum(args.gt) if args.gt else []
     sp = last_json(os.path.join(out, "speed.log"))
     rate = open(os.path.join(out, "rate")).read().strip() if os.path.exists(os.path.join(out, "rate")) else "?"
     say(f"guest pipeline speed (offline replay of 12 frame sets): "
         f"{sp['frame_sets_per_s']:.2f} frame sets/s; feed rate factor {rate} (bag: 10 fps)" if sp else "guest speed test: no result")
-    nominal(out, args, gt)
-    lost(out, args)
-    mavlink(out, gt)
-    gpio(out, args)
-    record_killed(out, args)
+    if "nominal" in ran:
+        nominal(out, args, gt)
+    if "lost" in ran:
+        lost(out, args)
+    mavlink(out, gt, [n for n in ("nominal", "lost") if n in ran])
+    if "gpio" in ran:
+        gpio(out, args)
+    if "killed" in ran:
+        record_killed(out, args)
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
     with open(os.path.join(out, "summary.txt"), "w") as f:
         f.write("\n".join(LINES) + "\n")

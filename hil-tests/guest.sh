@@ -2,6 +2,9 @@
 # Results go to /mnt/out; hil-tests/check.py judges them on the host. Every
 # command is bounded by `timeout`, so the guest always reaches poweroff.
 #
+# $IN/scenarios (optional) lists the scenarios to run, by name: capture
+# nominal lost gpio killed (the default: all).
+#
 # Event times in $OUT/events.txt (`name t_ns`) come from /proc/uptime and are
 # only compared with each other; times compared with poses come from the
 # feeder's JSON report (CLOCK_MONOTONIC, the captures' time base).
@@ -12,12 +15,15 @@ BAG=/in/flight.mcap
 CFG=$IN/hil.toml
 DUR=${HIL_SCENARIO_S:-45}
 DEVICES=/dev/video0,/dev/video1,/dev/video2
+SCENARIOS=$(cat "$IN/scenarios" 2>/dev/null || echo capture nominal lost gpio killed)
+want() { case " $SCENARIOS " in *" $1 "*) return 0 ;; esac; return 1; }
 now_ns() { awk '{printf "%.0f\n", $1 * 1000000000}' /proc/uptime; }
 event() { echo "$1 $(now_ns)" >>"$OUT/events.txt"; echo "HIL-EVENT $1"; }
 : >"$OUT/events.txt"
 ls -l /dev/video* 2>&1
 cat /sys/devices/virtual/video4linux/video*/name 2>&1
-echo "HIL: nproc=$(nproc) mem=$(awk '/MemTotal/ {print $2}' /proc/meminfo)kB"
+echo "$(uname -m) $(uname -r)" >"$OUT/uname.txt"
+echo "HIL: $(cat "$OUT/uname.txt") nproc=$(nproc) mem=$(awk '/MemTotal/ {print $2}' /proc/meminfo)kB"
 
 # ---- speed of this guest: the pipeline offline on 12 frame sets ----
 timeout 120 spherevo replay /in/small.mcap --config "$CFG" --json >"$OUT/speed.log" 2>&1
@@ -29,6 +35,7 @@ if [ -f "$IN/rate" ]; then RATE=$(cat "$IN/rate"); else
 fi
 echo "$RATE" >"$OUT/rate"
 echo "HIL: guest pipeline speed ${FPS:-?} frame sets/s offline; feed rate $RATE"
+echo "HIL: scenarios $SCENARIOS"
 
 # feed LOG ARGS...: starts a feeder of all three cameras and waits (bounded)
 # until it has loaded the bag and started playing.
@@ -61,6 +68,7 @@ stop_run() {
 }
 
 # ---- capture: feed the three loopback devices, `spherevo record` the captures ----
+if want capture; then
 echo "HIL-SCENARIO capture"
 feed "$OUT/feed-capture.log" --loop --duration 60
 timeout 60 spherevo record --config "$CFG" --out /tmp/rec.mcap --duration 12 --json \
@@ -71,8 +79,10 @@ wait "$feeder"
 echo "HIL: feed status $?"
 cp /tmp/rec.mcap "$OUT/rec.mcap" 2>/dev/null
 rm -f /tmp/rec.mcap
+fi
 
 # ---- 1 nominal (+ 4 SIGTERM): the bag played once, `spherevo run` on the captures ----
+if want nominal; then
 echo "HIL-SCENARIO nominal"
 timeout 200 spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
     --pose-log "$OUT/nominal-poses.csv" --json >"$OUT/run-nominal.log" 2>&1 &
@@ -82,8 +92,10 @@ wait "$feeder"
 event nominal-feeder-done
 sleep 2
 stop_run "$run" nominal
+fi
 
 # ---- 2 one camera lost mid-run (its device closed), then back ----
+if want lost; then
 echo "HIL-SCENARIO camera-lost"
 OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR / 2))")
 timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
@@ -96,6 +108,7 @@ wait "$feeder"
 event lost-feeder-done
 sleep 2
 stop_run "$run" lost
+fi
 
 # ---- 3 GPIO trigger on a gpio-sim line (module built by the harness) ----
 # The daemon requests the line as an output and pulses it at rate_hz
@@ -143,7 +156,9 @@ gpio_scenario() {
     echo "run: $(wc -l <"$OUT/gpio-edges.txt") rising edges seen on $CHIP line 0" >"$OUT/gpio.txt"
 }
 echo "HIL-SCENARIO gpio"
-if [ -e "$IN/gpio-sim" ]; then
+if ! want gpio; then
+    echo "not run: not selected for this guest" >"$OUT/gpio.txt"
+elif [ -e "$IN/gpio-sim" ]; then
     gpio_scenario || echo "failed: the gpio-sim chip could not be set up" >"$OUT/gpio.txt"
 else
     echo "not run: no gpio-sim module for this kernel (CONFIG_GPIO_SIM unset and the harness built none)" >"$OUT/gpio.txt"
@@ -152,6 +167,7 @@ cat "$OUT/gpio.txt"
 
 # ---- 5 record killed: SIGKILL mid-recording (a battery pulled); the partial
 # bag, with no footer or summary, must still replay (checked on the host) ----
+if want killed; then
 echo "HIL-SCENARIO record-killed"
 feed "$OUT/feed-killed.log" --loop --duration 60
 event record-start
@@ -165,4 +181,5 @@ wait "$feeder"
 ls -l /tmp/killed.mcap 2>&1
 cp /tmp/killed.mcap "$OUT/killed.mcap" 2>/dev/null
 rm -f /tmp/killed.mcap
+fi
 echo "HIL: scenarios done"

@@ -13,7 +13,8 @@ OUT=/mnt/out
 IN=/mnt/in
 BAG=/in/flight.mcap
 CFG=$IN/hil.toml
-DUR=${HIL_SCENARIO_S:-45}
+# Seconds of feed per run scenario ($IN/duration: set by a harness whose guest is slower).
+DUR=$(cat "$IN/duration" 2>/dev/null || echo "${HIL_SCENARIO_S:-45}")
 DEVICES=/dev/video0,/dev/video1,/dev/video2
 SCENARIOS=$(cat "$IN/scenarios" 2>/dev/null || echo capture nominal lost gpio killed)
 want() { case " $SCENARIOS " in *" $1 "*) return 0 ;; esac; return 1; }

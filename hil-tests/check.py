@@ -184,13 +184,13 @@ def feeders(out, name):
     return j
 
 
-def sigterm(out, name, ev):
+def sigterm(out, name, ev, bound_s):
     a, b = ev.get(f"{name}-sigterm"), ev.get(f"{name}-exited")
     if a is None or b is None:
         check(False, f"{name}: SIGTERM times recorded")
         return
     dt = (b - a) / 1e9
-    check(dt < 1.0, f"scenario 4 ({name}): SIGTERM -> exit in {dt:.2f} s (< 1 s)")
+    check(dt < bound_s, f"scenario 4 ({name}): SIGTERM -> exit in {dt:.2f} s (< {bound_s:g} s)")
     # iceoryx2 keeps one 16-byte `*.global_mgmt` segment per boot by design
     # (a counter shared by every iceoryx2 process, iceoryx2 #1650): not the
     # daemon's; its node, service and data segments must all be gone.
@@ -225,7 +225,7 @@ def nominal(out, args, gt):
             check(False, f"nominal: only {len(pairs)} poses matched to ground truth")
     else:
         check(False, "nominal: trajectory, ground truth and feeder report present")
-    sigterm(out, "nominal", ev)
+    sigterm(out, "nominal", ev, args.sigterm_s)
 
 
 def lost(out, args):
@@ -255,7 +255,7 @@ def lost(out, args):
     if j:
         c1 = j["cameras"][1]
         check(c1["opens"] >= 2, f"scenario 2: camera 1 was reopened ({c1['opens']} opens)")
-    sigterm(out, "lost", ev)
+    sigterm(out, "lost", ev, args.sigterm_s)
 
 
 def read_mavlink(path):
@@ -436,6 +436,8 @@ def main():
     ap.add_argument("--bag", required=True)
     ap.add_argument("--gt", help="ground truth of the bag (TUM, bag time)")
     ap.add_argument("--elapsed", type=float, default=0)
+    ap.add_argument("--sigterm-s", type=float, default=1.0,
+                    help="bound of SIGTERM -> exit as the guest's shell measures it (default 1 s)")
     ap.add_argument("--scenarios", default=" ".join(SCENARIOS),
                     help="the scenarios the guest ran (guest.sh names; default: all)")
     args = ap.parse_args()

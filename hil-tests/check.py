@@ -225,6 +225,12 @@ def nominal(out, args, gt):
             check(False, f"nominal: only {len(pairs)} poses matched to ground truth")
     else:
         check(False, "nominal: trajectory, ground truth and feeder report present")
+    sub = os.path.join(out, "nominal-subscriber.log")
+    if j and os.path.exists(sub):
+        got = [l for l in open(sub, errors="replace") if re.match(r"^seq \d+ t [0-9.]+ s ", l)]
+        say(f"    iceoryx2 consumer in the guest (pose_subscriber): {len(got)} poses of {j['published']} published")
+        check(len(got) >= 0.9 * j["published"] and len(got) > 0,
+              "nominal: the iceoryx2 consumer received >= 90 % of the published poses")
     sigterm(out, "nominal", ev, args.sigterm_s)
 
 

@@ -15,6 +15,9 @@ BAG=/in/flight.mcap
 CFG=$IN/hil.toml
 # Seconds of feed per run scenario ($IN/duration: set by a harness whose guest is slower).
 DUR=$(cat "$IN/duration" 2>/dev/null || echo "${HIL_SCENARIO_S:-45}")
+# Bound of a feeder or daemon run: 200 s, more for a longer feed.
+RUN_S=$((DUR + 80))
+[ "$RUN_S" -ge 200 ] || RUN_S=200
 DEVICES=/dev/video0,/dev/video1,/dev/video2
 SCENARIOS=$(cat "$IN/scenarios" 2>/dev/null || echo capture nominal lost gpio killed)
 want() { case " $SCENARIOS " in *" $1 "*) return 0 ;; esac; return 1; }
@@ -43,7 +46,7 @@ echo "HIL: scenarios $SCENARIOS"
 feed() {
     logf=$1
     shift
-    timeout 200 spherevo feed "$BAG" --devices "$DEVICES" --rate "$RATE" --json "$@" \
+    timeout "$RUN_S" spherevo feed "$BAG" --devices "$DEVICES" --rate "$RATE" --json "$@" \
         >"$logf" 2>&1 &
     feeder=$!
     i=0
@@ -85,13 +88,23 @@ fi
 # ---- 1 nominal (+ 4 SIGTERM): the bag played once, `spherevo run` on the captures ----
 if want nominal; then
 echo "HIL-SCENARIO nominal"
-timeout 200 spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
+timeout "$RUN_S" spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
     --pose-log "$OUT/nominal-poses.csv" --json >"$OUT/run-nominal.log" 2>&1 &
 run=$!
 feed "$OUT/feed-nominal.log" --duration "$DUR"
+# An iceoryx2 consumer, when the harness packed one (examples/pose_subscriber.rs):
+# it ends by itself 15 s after the last pose, before the daemon's SIGTERM, so
+# that the shared-memory check below sees only what the daemon left.
+sub=
+if command -v pose_subscriber >/dev/null 2>&1; then
+    timeout "$RUN_S" pose_subscriber spherevo/pose --timeout 15 \
+        >"$OUT/nominal-subscriber.log" 2>"$OUT/nominal-subscriber.err" &
+    sub=$!
+fi
 wait "$feeder"
 event nominal-feeder-done
 sleep 2
+[ -z "$sub" ] || wait "$sub"
 stop_run "$run" nominal
 fi
 
@@ -99,7 +112,7 @@ fi
 if want lost; then
 echo "HIL-SCENARIO camera-lost"
 OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR / 2))")
-timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
+timeout "$RUN_S" spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
     --pose-log "$OUT/lost-poses.csv" --json >"$OUT/run-lost.log" 2>&1 &
 run=$!
 # Looped, so the feed outlasts the outage whatever the guest's speed (one pass

@@ -32,10 +32,12 @@ echo "HIL: $(cat "$OUT/uname.txt") nproc=$(nproc) mem=$(awk '/MemTotal/ {print $
 # ---- speed of this guest: the pipeline offline on 12 frame sets ----
 timeout 120 spherevo replay /in/small.mcap --config "$CFG" --json >"$OUT/speed.log" 2>&1
 FPS=$(tail -n 1 "$OUT/speed.log" | sed -n 's/.*"frame_sets_per_s":\([0-9.]*\).*/\1/p')
-# Feed at a rate the daemon can nearly keep up with (the bag is 10 fps),
-# unless the host fixed it.
+# Feed at a rate the daemon can nearly keep up with (the bag is 10 fps): a
+# fraction of the measured speed ($IN/rate_fraction, default 0.7), unless the
+# host fixed the rate.
+FRAC=$(cat "$IN/rate_fraction" 2>/dev/null || echo 0.7)
 if [ -f "$IN/rate" ]; then RATE=$(cat "$IN/rate"); else
-    RATE=$(awk -v f="${FPS:-1}" 'BEGIN { r = 0.7 * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
+    RATE=$(awk -v f="${FPS:-1}" -v k="$FRAC" 'BEGIN { r = k * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
 fi
 echo "$RATE" >"$OUT/rate"
 echo "HIL: guest pipeline speed ${FPS:-?} frame sets/s offline; feed rate $RATE"

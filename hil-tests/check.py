@@ -11,6 +11,8 @@ import subprocess
 import sys
 
 FAILS = []
+# What hil-tests/guest.sh can run, by the names of its $IN/scenarios file.
+SCENARIOS = ("capture", "nominal", "lost", "gpio", "killed")
 LINES = []
 
 
@@ -182,13 +184,13 @@ def feeders(out, name):
     return j
 
 
-def sigterm(out, name, ev):
+def sigterm(out, name, ev, bound_s):
     a, b = ev.get(f"{name}-sigterm"), ev.get(f"{name}-exited")
     if a is None or b is None:
         check(False, f"{name}: SIGTERM times recorded")
         return
     dt = (b - a) / 1e9
-    check(dt < 1.0, f"scenario 4 ({name}): SIGTERM -> exit in {dt:.2f} s (< 1 s)")
+    check(dt < bound_s, f"scenario 4 ({name}): SIGTERM -> exit in {dt:.2f} s (< {bound_s:g} s)")
     # iceoryx2 keeps one 16-byte `*.global_mgmt` segment per boot by design
     # (a counter shared by every iceoryx2 process, iceoryx2 #1650): not the
     # daemon's; its node, service and data segments must all be gone.
@@ -223,7 +225,13 @@ def nominal(out, args, gt):
             check(False, f"nominal: only {len(pairs)} poses matched to ground truth")
     else:
         check(False, "nominal: trajectory, ground truth and feeder report present")
-    sigterm(out, "nominal", ev)
+    sub = os.path.join(out, "nominal-subscriber.log")
+    if j and os.path.exists(sub):
+        got = [l for l in open(sub, errors="replace") if re.match(r"^seq \d+ t [0-9.]+ s ", l)]
+        say(f"    iceoryx2 consumer in the guest (pose_subscriber): {len(got)} poses of {j['published']} published")
+        check(len(got) >= 0.9 * j["published"] and len(got) > 0,
+              "nominal: the iceoryx2 consumer received >= 90 % of the published poses")
+    sigterm(out, "nominal", ev, args.sigterm_s)
 
 
 def lost(out, args):
@@ -253,7 +261,7 @@ def lost(out, args):
     if j:
         c1 = j["cameras"][1]
         check(c1["opens"] >= 2, f"scenario 2: camera 1 was reopened ({c1['opens']} opens)")
-    sigterm(out, "lost", ev)
+    sigterm(out, "lost", ev, args.sigterm_s)
 
 
 def read_mavlink(path):
@@ -274,7 +282,7 @@ def finite(v):
     return all(math.isfinite(x) for x in (v if isinstance(v, list) else [v]))
 
 
-def mavlink(out, gt):
+def mavlink(out, gt, runs):
     """What pymavlink received on the host from the guest's ttyS1, split
     into the two daemon runs by the feeders' windows (VPE `usec` is the
     guest's CLOCK_MONOTONIC: no TIMESYNC answer comes from the host)."""
@@ -296,7 +304,7 @@ def mavlink(out, gt):
     check(all(finite(m[k]) for m in vpe for k in keys), "no NaN or infinity in position, attitude or covariance")
     check(all(isinstance(m.get("covariance"), list) and len(m["covariance"]) == 21 for m in vpe),
           "covariance present (21 floats: the MAVLink 2 extension)")
-    for name in ("nominal", "lost"):
+    for name in runs:
         j = last_json(os.path.join(out, f"run-{name}.log"))
         fj = last_json(os.path.join(out, f"feed-{name}.log"))
         if not j or not fj:
@@ -468,23 +476,35 @@ def main():
     ap.add_argument("--gt", help="ground truth of the bag (TUM, bag time)")
     ap.add_argument("--elapsed", type=float, default=0)
     ap.add_argument("--imu-feed", help="the host IMU feeder's log (`spherevo feed --mavlink --json`)")
+    ap.add_argument("--sigterm-s", type=float, default=1.0,
+                    help="bound of SIGTERM -> exit as the guest's shell measures it (default 1 s)")
+    ap.add_argument("--scenarios", default=" ".join(SCENARIOS),
+                    help="the scenarios the guest ran (guest.sh names; default: all)")
     args = ap.parse_args()
     out = os.path.join(args.share, "out")
+    ran = args.scenarios.split()
     console = open(args.console, errors="replace").read()
     m = re.search(r"HIL-GUEST-BOOTED uptime=([0-9.]+)", console)
     say(f"guest booted to /init at {m.group(1) if m else '?'} s of guest uptime")
-    capture(out, args)
+    say(f"scenarios: {' '.join(ran)}")
+    if "capture" in ran:
+        capture(out, args)
     gt = read_tum(args.gt) if args.gt else []
     sp = last_json(os.path.join(out, "speed.log"))
     rate = open(os.path.join(out, "rate")).read().strip() if os.path.exists(os.path.join(out, "rate")) else "?"
     say(f"guest pipeline speed (offline replay of 12 frame sets): "
         f"{sp['frame_sets_per_s']:.2f} frame sets/s; feed rate factor {rate} (bag: 10 fps)" if sp else "guest speed test: no result")
-    nominal(out, args, gt)
-    lost(out, args)
-    mavlink(out, gt)
-    imu(out, args)
-    gpio(out, args)
-    record_killed(out, args)
+    if "nominal" in ran:
+        nominal(out, args, gt)
+    if "lost" in ran:
+        lost(out, args)
+    mavlink(out, gt, [n for n in ("nominal", "lost") if n in ran])
+    if "nominal" in ran and args.imu_feed:
+        imu(out, args)
+    if "gpio" in ran:
+        gpio(out, args)
+    if "killed" in ran:
+        record_killed(out, args)
     say(f"HIL summary: {len(FAILS)} failed checks, host time so far {args.elapsed:.0f} s")
     with open(os.path.join(out, "summary.txt"), "w") as f:
         f.write("\n".join(LINES) + "\n")

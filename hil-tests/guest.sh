@@ -2,6 +2,9 @@
 # Results go to /mnt/out; hil-tests/check.py judges them on the host. Every
 # command is bounded by `timeout`, so the guest always reaches poweroff.
 #
+# $IN/scenarios (optional) lists the scenarios to run, by name: capture
+# nominal lost gpio killed (the default: all).
+#
 # Event times in $OUT/events.txt (`name t_ns`) come from /proc/uptime and are
 # only compared with each other; times compared with poses come from the
 # feeder's JSON report (CLOCK_MONOTONIC, the captures' time base).
@@ -10,32 +13,42 @@ OUT=/mnt/out
 IN=/mnt/in
 BAG=/in/flight.mcap
 CFG=$IN/hil.toml
-DUR=${HIL_SCENARIO_S:-45}
+# Seconds of feed per run scenario ($IN/duration: set by a harness whose guest is slower).
+DUR=$(cat "$IN/duration" 2>/dev/null || echo "${HIL_SCENARIO_S:-45}")
+# Bound of a feeder or daemon run: 200 s, more for a longer feed.
+RUN_S=$((DUR + 80))
+[ "$RUN_S" -ge 200 ] || RUN_S=200
 DEVICES=/dev/video0,/dev/video1,/dev/video2
+SCENARIOS=$(cat "$IN/scenarios" 2>/dev/null || echo capture nominal lost gpio killed)
+want() { case " $SCENARIOS " in *" $1 "*) return 0 ;; esac; return 1; }
 now_ns() { awk '{printf "%.0f\n", $1 * 1000000000}' /proc/uptime; }
 event() { echo "$1 $(now_ns)" >>"$OUT/events.txt"; echo "HIL-EVENT $1"; }
 : >"$OUT/events.txt"
 ls -l /dev/video* 2>&1
 cat /sys/devices/virtual/video4linux/video*/name 2>&1
-echo "HIL: nproc=$(nproc) mem=$(awk '/MemTotal/ {print $2}' /proc/meminfo)kB"
+echo "$(uname -m) $(uname -r)" >"$OUT/uname.txt"
+echo "HIL: $(cat "$OUT/uname.txt") nproc=$(nproc) mem=$(awk '/MemTotal/ {print $2}' /proc/meminfo)kB"
 
 # ---- speed of this guest: the pipeline offline on 12 frame sets ----
 timeout 120 spherevo replay /in/small.mcap --config "$CFG" --json >"$OUT/speed.log" 2>&1
 FPS=$(tail -n 1 "$OUT/speed.log" | sed -n 's/.*"frame_sets_per_s":\([0-9.]*\).*/\1/p')
-# Feed at a rate the daemon can nearly keep up with (the bag is 10 fps),
-# unless the host fixed it.
+# Feed at a rate the daemon can nearly keep up with (the bag is 10 fps): a
+# fraction of the measured speed ($IN/rate_fraction, default 0.7), unless the
+# host fixed the rate.
+FRAC=$(cat "$IN/rate_fraction" 2>/dev/null || echo 0.7)
 if [ -f "$IN/rate" ]; then RATE=$(cat "$IN/rate"); else
-    RATE=$(awk -v f="${FPS:-1}" 'BEGIN { r = 0.7 * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
+    RATE=$(awk -v f="${FPS:-1}" -v k="$FRAC" 'BEGIN { r = k * f / 10; if (r > 1) r = 1; if (r < 0.05) r = 0.05; printf "%.3f\n", r }')
 fi
 echo "$RATE" >"$OUT/rate"
 echo "HIL: guest pipeline speed ${FPS:-?} frame sets/s offline; feed rate $RATE"
+echo "HIL: scenarios $SCENARIOS"
 
 # feed LOG ARGS...: starts a feeder of all three cameras and waits (bounded)
 # until it has loaded the bag and started playing.
 feed() {
     logf=$1
     shift
-    timeout 200 spherevo feed "$BAG" --devices "$DEVICES" --rate "$RATE" --json "$@" \
+    timeout "$RUN_S" spherevo feed "$BAG" --devices "$DEVICES" --rate "$RATE" --json "$@" \
         >"$logf" 2>&1 &
     feeder=$!
     i=0
@@ -61,6 +74,7 @@ stop_run() {
 }
 
 # ---- capture: feed the three loopback devices, `spherevo record` the captures ----
+if want capture; then
 echo "HIL-SCENARIO capture"
 feed "$OUT/feed-capture.log" --loop --duration 60
 timeout 60 spherevo record --config "$CFG" --out /tmp/rec.mcap --duration 12 --json \
@@ -71,22 +85,36 @@ wait "$feeder"
 echo "HIL: feed status $?"
 cp /tmp/rec.mcap "$OUT/rec.mcap" 2>/dev/null
 rm -f /tmp/rec.mcap
+fi
 
 # ---- 1 nominal (+ 4 SIGTERM): the bag played once, `spherevo run` on the captures ----
+if want nominal; then
 echo "HIL-SCENARIO nominal"
-timeout 200 spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
+timeout "$RUN_S" spherevo run --config "$CFG" --tum "$OUT/nominal.tum" \
     --pose-log "$OUT/nominal-poses.csv" --json >"$OUT/run-nominal.log" 2>&1 &
 run=$!
 feed "$OUT/feed-nominal.log" --duration "$DUR"
+# An iceoryx2 consumer, when the harness packed one (examples/pose_subscriber.rs):
+# it ends by itself 15 s after the last pose, before the daemon's SIGTERM, so
+# that the shared-memory check below sees only what the daemon left.
+sub=
+if command -v pose_subscriber >/dev/null 2>&1; then
+    timeout "$RUN_S" pose_subscriber spherevo/pose --timeout 15 \
+        >"$OUT/nominal-subscriber.log" 2>"$OUT/nominal-subscriber.err" &
+    sub=$!
+fi
 wait "$feeder"
 event nominal-feeder-done
 sleep 2
+[ -z "$sub" ] || wait "$sub"
 stop_run "$run" nominal
+fi
 
 # ---- 2 one camera lost mid-run (its device closed), then back ----
+if want lost; then
 echo "HIL-SCENARIO camera-lost"
 OUTAGE=$(cat "$IN/outage" 2>/dev/null || echo "1:$((DUR / 4)):$((DUR / 2))")
-timeout 200 spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
+timeout "$RUN_S" spherevo run --config "$CFG" --tum "$OUT/lost.tum" \
     --pose-log "$OUT/lost-poses.csv" --json >"$OUT/run-lost.log" 2>&1 &
 run=$!
 # Looped, so the feed outlasts the outage whatever the guest's speed (one pass
@@ -96,6 +124,7 @@ wait "$feeder"
 event lost-feeder-done
 sleep 2
 stop_run "$run" lost
+fi
 
 # ---- 3 GPIO trigger on a gpio-sim line (module built by the harness) ----
 # The daemon requests the line as an output and pulses it at rate_hz
@@ -143,7 +172,9 @@ gpio_scenario() {
     echo "run: $(wc -l <"$OUT/gpio-edges.txt") rising edges seen on $CHIP line 0" >"$OUT/gpio.txt"
 }
 echo "HIL-SCENARIO gpio"
-if [ -e "$IN/gpio-sim" ]; then
+if ! want gpio; then
+    echo "not run: not selected for this guest" >"$OUT/gpio.txt"
+elif [ -e "$IN/gpio-sim" ]; then
     gpio_scenario || echo "failed: the gpio-sim chip could not be set up" >"$OUT/gpio.txt"
 else
     echo "not run: no gpio-sim module for this kernel (CONFIG_GPIO_SIM unset and the harness built none)" >"$OUT/gpio.txt"
@@ -152,6 +183,7 @@ cat "$OUT/gpio.txt"
 
 # ---- 5 record killed: SIGKILL mid-recording (a battery pulled); the partial
 # bag, with no footer or summary, must still replay (checked on the host) ----
+if want killed; then
 echo "HIL-SCENARIO record-killed"
 feed "$OUT/feed-killed.log" --loop --duration 60
 event record-start
@@ -165,4 +197,5 @@ wait "$feeder"
 ls -l /tmp/killed.mcap 2>&1
 cp /tmp/killed.mcap "$OUT/killed.mcap" 2>/dev/null
 rm -f /tmp/killed.mcap
+fi
 echo "HIL: scenarios done"

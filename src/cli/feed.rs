@@ -27,9 +27,11 @@
 //! with the frames (a sample at bag time `t` is sent when a frame at `t`
 //! would be due, stamped with that due time on this process's
 //! `CLOCK_MONOTONIC`), TIMESYNC answered on the same clock, a 1 Hz
-//! HEARTBEAT. The bag does not carry an IMU in this release, so the samples
-//! are synthesised (`sim::imu::synthesize`, ideal sensor) from the bag's
-//! ground truth (`/rig/ground_truth`, simulated bags): positions by a
+//! HEARTBEAT. A bag played at its recorded pace (`--rate 1`) that has an
+//! `/imu` channel plays its own samples. Otherwise (no `/imu`, or another
+//! rate: a flight played faster turns faster, which recorded samples cannot
+//! show) the samples are synthesised (`sim::imu::synthesize`, ideal sensor)
+//! from the bag's ground truth (`/rig/ground_truth`, simulated bags): positions by a
 //! Catmull-Rom spline through the frame sets', rotations by slerp, played at
 //! `--rate` (the flight played twice as fast turns twice as fast), the IMU
 //! frame the body FRD frame of `[publish.mavlink]`'s default mounting
@@ -234,6 +236,7 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     let mut times: Vec<u64> = Vec::new();
     let mut frames: Vec<Vec<GrayImage>> = Vec::new();
     let mut truth: Vec<Option<Isometry3<f64>>> = Vec::new();
+    let mut recorded_imu: Vec<ImuSample> = Vec::new();
     let mut bytes = 0usize;
     let mut sets = reader.frame_sets()?;
     for rec in sets.by_ref() {
@@ -261,6 +264,7 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
         }
         times.push(rec.timestamp_ns);
         truth.push(rec.ground_truth);
+        recorded_imu.extend_from_slice(&rec.imu);
         frames.push(imgs);
     }
     if sets.skipped_frame_sets() > 0 {
@@ -285,7 +289,15 @@ pub fn run(args: &FeedArgs) -> Result<FeedReport, CliError> {
     let late_ns = (2.0 * interval as f64 / args.rate) as u64;
     let imu_samples = match &args.mavlink {
         None => Vec::new(),
-        Some(_) => imu_of_bag(&args.bag, &rig, &times, &truth, loop_len, args)?,
+        Some(_) => imu_of_bag(
+            &args.bag,
+            &rig,
+            &times,
+            &truth,
+            &recorded_imu,
+            loop_len,
+            args,
+        )?,
     };
 
     let mut outputs: Vec<Option<V4l2Output>> = Vec::with_capacity(active.len());
@@ -490,15 +502,28 @@ impl Trajectory for GroundTruthFlight {
 }
 
 /// The IMU samples of one loop, stamped in played ns since the first frame
-/// set (module doc: synthesised from the ground truth).
+/// set: the bag's own `/imu` when it has one and plays at its recorded pace,
+/// else synthesised from the ground truth (module doc).
 fn imu_of_bag(
     bag: &std::path::Path,
     rig: &crate::rig_file::RigConfig,
     times: &[u64],
     truth: &[Option<Isometry3<f64>>],
+    recorded: &[ImuSample],
     loop_len_ns: u64,
     args: &FeedArgs,
 ) -> Result<Vec<ImuSample>, CliError> {
+    if !recorded.is_empty() && args.rate == 1.0 {
+        let t0 = times[0];
+        return Ok(recorded
+            .iter()
+            .filter(|s| s.timestamp_ns >= t0 && s.timestamp_ns - t0 < loop_len_ns)
+            .map(|s| ImuSample {
+                timestamp_ns: s.timestamp_ns - t0,
+                ..*s
+            })
+            .collect());
+    }
     let poses: Option<Vec<Isometry3<f64>>> = truth.iter().copied().collect();
     let poses = match poses {
         Some(p) if p.len() >= 2 => p,

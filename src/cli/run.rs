@@ -134,10 +134,15 @@ pub fn run(args: &RunArgs) -> Result<serde_json::Value, CliError> {
     let cfg = Config::load(&args.config)?;
     let rig = Rig::from_cameras(&cfg.cameras);
     crate::service::logging::init("info");
+    // The rig axis along the mount's body z (down when level), as in replay.
+    let r = &cfg.publish.mavlink.rotation_body_rig;
+    let down_rig = nalgebra::Vector3::new(r[2][0], r[2][1], r[2][2]);
     let builder = PipelineBuilder::from_config(&cfg, &rig)
         .mode(Mode::Realtime)
         .record_trajectory(false)
-        .monotonic_clock(monotonic_ns);
+        .monotonic_clock(monotonic_ns)
+        .imu(cfg.imu)
+        .gravity_down_rig(down_rig);
     let mut service = Service::builder().pipeline(builder).build()?;
     let mut tum = match &args.tum {
         Some(p) => Some(TumFileSink::create(p).map_err(|e| format!("{}: {e}", p.display()))?),

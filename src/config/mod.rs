@@ -30,6 +30,11 @@ pub use crate::rig_file::{
 #[serde(deny_unknown_fields)]
 pub struct Config {
     pub cameras: Vec<CameraConfig>,
+    /// Where the autopilot's IMU sits in the rig (`[imu]`, as in a rig file;
+    /// `spherevo calibrate --out` writes it). Without it the IMU is not used
+    /// by the estimation (the health line still reports it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imu: Option<crate::rig_file::ImuMount>,
     #[serde(default)]
     pub estimator: EstimatorConfig,
     #[serde(default)]
@@ -59,6 +64,7 @@ impl Config {
     pub fn with_rig(rig: RigConfig) -> Self {
         Self {
             cameras: rig.cameras,
+            imu: rig.imu,
             estimator: EstimatorConfig::default(),
             tracker: Default::default(),
             odometry: Default::default(),
@@ -70,6 +76,9 @@ impl Config {
 
     pub fn validate(&self, file: &Path) -> Result<(), ConfigError> {
         validate_cameras(&self.cameras, file)?;
+        if let Some(imu) = &self.imu {
+            crate::rig_file::validate_imu(imu, file)?;
+        }
         let e = &self.estimator;
         let err = |key: &str, message: &str| ConfigError {
             file: file.to_path_buf(),

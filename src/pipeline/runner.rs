@@ -31,12 +31,14 @@
 //!
 //! # Keeping work off the critical path (realtime)
 //! The latency's critical path is the slowest camera's tracking plus the
-//! estimation. Two other consumers of the cores are kept off it: the
-//! bundle-adjustment thread runs niced by [`BA_NICE_INCREMENT`] (a solve is
-//! 100-250 ms of CPU; at equal priority it held one of two cores while three
-//! trackers waited), and a paced source reads (decodes) the next frame set
-//! only once the trackers gave the last images back or half a frame
-//! interval passed. `stage_ms` in the report shows each stage's wall and CPU
+//! estimation. A paced source reads (decodes) the next frame set only once
+//! the trackers gave the last images back or half a frame interval passed,
+//! so decoding does not take a core from them. The bundle-adjustment thread
+//! (a solve is 100-250 ms of CPU) keeps the pipeline's priority: niced, it
+//! cut the V2_03 flight's realtime p99 from 18.8 to 16.9 ms on an idle
+//! machine, but under saturation (a slow guest, a loaded companion) a niced
+//! solver starves and the metric scale is late; `[threads]` can give the
+//! tracking threads a real-time priority instead. `stage_ms` in the report shows each stage's wall and CPU
 //! time per frame set; wall above CPU is waiting for a core.
 //!
 //! # Latency
@@ -663,9 +665,6 @@ impl Pipeline {
             if let Some((mut worker, jobs, results)) = ba_worker {
                 scope.spawn(move || {
                     on_start(Stage::BundleAdjustment);
-                    if realtime {
-                        lower_priority(BA_NICE_INCREMENT);
-                    }
                     worker.run(&jobs, &results);
                 });
             }
@@ -802,32 +801,6 @@ fn connect_ba(
     let (res_tx, res_rx) = bounded::<BaJob>(1);
     window.connect(job_tx, res_rx, !realtime);
     Some((BaWorker::new(cfg, rig), job_rx, res_tx))
-}
-
-/// Nice increment of the bundle-adjustment thread in realtime mode. The
-/// solver never blocks the estimation there (`bundle` module doc) and
-/// each solve takes 100-250 ms of CPU: at the same priority it holds a core
-/// the tracking workers wait for (on 2 cores, three trackers and the solver
-/// share them), which is where the latency's tail came from. Niced, the
-/// scheduler lets a waking tracker preempt it; it still gets the idle time.
-/// A SCHED_FIFO priority from `[threads]` is not affected (nice applies to
-/// normal scheduling only).
-pub const BA_NICE_INCREMENT: i32 = 10;
-
-/// Raises the calling thread's nice value by `increment` (at most 19).
-/// Best effort: a failure leaves the thread as it was.
-fn lower_priority(increment: i32) {
-    // SAFETY: gettid has no preconditions; getpriority/setpriority on the
-    // calling thread's id only change this thread's nice value.
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        *libc::__errno_location() = 0;
-        let current = libc::getpriority(libc::PRIO_PROCESS, tid);
-        if current == -1 && *libc::__errno_location() != 0 {
-            return;
-        }
-        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, (current + increment).min(19));
-    }
 }
 
 /// p50, p99 and max of samples (nearest-rank).

@@ -78,7 +78,8 @@ free_port() {
 # With $imu_feed_bag set, the recorder is also the host's end of the serial line
 # for the autopilot: `$bin feed --mavlink` plays that bag's IMU as HIGHRES_IMU
 # (and answers TIMESYNC, sends HEARTBEAT) through it, at the guest's feed rate
-# once the guest has chosen it; its log is $run_dir/feed-imu.log.
+# once the guest has chosen it, until a scenario after the nominal one starts;
+# its log is $run_dir/feed-imu.log.
 boot_guest() {
     local secs=$1 port=$2 qemu_pid rx_pid imu_pid="" qemu_status=0 aport="" fwd=()
     shift 2
@@ -101,6 +102,20 @@ boot_guest() {
         ) >"$run_dir/feed-imu.log" 2>&1 &
         imu_pid=$!
         log "host autopilot: the bag's IMU as HIGHRES_IMU into the guest's MAVLink port (via udp:127.0.0.1:$aport)"
+        # Only the nominal scenario checks the IMU: the feeder stops (and prints
+        # its summary) when a later scenario starts, so 200 Hz of serial bytes
+        # do not load the emulated guest while it captures on the GPIO trigger.
+        (
+            while kill -0 "$imu_pid" 2>/dev/null; do
+                for f in run-lost.log gpio-setup.txt record-killed.log; do
+                    if [ -e "$share/out/$f" ]; then
+                        kill -TERM "$imu_pid" 2>/dev/null
+                        exit 0
+                    fi
+                done
+                sleep 0.5
+            done
+        ) &
     fi
     wait "$qemu_pid" || qemu_status=$?
     if [ -n "$imu_pid" ]; then

@@ -14,6 +14,7 @@ use std::path::Path;
 use std::process::Command;
 
 mod common;
+use common::tiny_rig;
 use common::{ok, spherevo, temp_dir};
 
 use nalgebra::{Isometry3, Vector3};
@@ -25,21 +26,8 @@ use spherevo::bag::{
     image_topic, proto, BagChannels, BagError, BagReader, BagWriter, ImuCovariance, Recovery,
     IMU_TOPIC,
 };
-use spherevo::config::RigConfig;
 use spherevo::stream::ImuSample;
 use spherevo::track::GrayImage;
-
-/// The built-in rig with 32 x 24 images.
-fn tiny_rig() -> RigConfig {
-    let mut rig = RigConfig::builtin_uav();
-    for c in &mut rig.cameras {
-        c.width = 32;
-        c.height = 24;
-        c.cx = 16.0;
-        c.cy = 12.0;
-    }
-    rig
-}
 
 const DT_FRAME: u64 = 33_333_333;
 const DT_IMU: u64 = 5_000_000;
@@ -354,7 +342,7 @@ fn a_cut_off_bag_keeps_its_imu_and_damage_never_panics() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-fn rig_of(bag: &Path) -> RigConfig {
+fn rig_of(bag: &Path) -> spherevo::config::RigConfig {
     BagReader::open(bag).unwrap().rig().clone()
 }
 

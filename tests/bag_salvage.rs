@@ -10,10 +10,10 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 mod common;
+use common::tiny_rig;
 use common::{ok, refused, spherevo, temp_dir};
 
 use spherevo::bag::{BagError, BagReader, BagWriter, Recovery};
-use spherevo::config::RigConfig;
 use spherevo::track::GrayImage;
 
 fn sim_bag(path: &Path, frames: u32) {
@@ -168,18 +168,6 @@ fn truncated_and_flipped_bags_replay_what_is_intact() {
         .unwrap();
     refused(&strict, "truncated");
     std::fs::remove_dir_all(&dir).ok();
-}
-
-/// The built-in rig with 32 x 24 images (principal points moved inside).
-fn tiny_rig() -> RigConfig {
-    let mut rig = RigConfig::builtin_uav();
-    for c in &mut rig.cameras {
-        c.width = 32;
-        c.height = 24;
-        c.cx = 16.0;
-        c.cy = 12.0;
-    }
-    rig
 }
 
 fn salvaged_sets(path: &Path) -> (u64, u64) {

@@ -1,5 +1,6 @@
 //! Helpers shared by the CLI integration tests: the built binary, a
-//! per-process temp folder, and the success / refusal checks on its output.
+//! per-process temp folder, the success / refusal checks on its output, and a
+//! small rig for bag tests.
 #![allow(dead_code)] // each test binary uses its own subset
 
 use std::path::{Path, PathBuf};
@@ -58,4 +59,16 @@ pub fn evo_ape_rmse(gt: &Path, est: &Path, align: &str) -> f64 {
         .find_map(|l| l.trim().strip_prefix("rmse"))
         .and_then(|v| v.trim().parse().ok())
         .unwrap_or_else(|| panic!("no rmse in evo's output: {text}"))
+}
+
+/// The built-in rig with 32 x 24 images (principal points moved inside).
+pub fn tiny_rig() -> spherevo::config::RigConfig {
+    let mut rig = spherevo::config::RigConfig::builtin_uav();
+    for c in &mut rig.cameras {
+        c.width = 32;
+        c.height = 24;
+        c.cx = 16.0;
+        c.cy = 12.0;
+    }
+    rig
 }
